@@ -1,0 +1,58 @@
+"""What every data source provides to the cache: work units, scenes, and a fingerprint.
+
+A source turns raw material (procedural seeds, CSV files, JSON tables) into `Scene`s. The cache
+never looks inside: it asks for the split's work units (picklable, e.g. a chunk index or a file
+path), hands them to worker processes one by one, and keys the result by `fingerprint(split)`,
+which must change whenever anything that changes the scenes changes (config values, input files).
+"""
+
+from __future__ import annotations
+
+import os
+from abc import ABC, abstractmethod
+from collections.abc import Hashable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+from mfp.data.batch import Scene
+
+
+@dataclass(frozen=True)
+class Timing:
+    """Sampling of a data set: seconds per step, history and future lengths (steps)."""
+
+    dt: float
+    t_hist: int
+    t_fut: int
+
+
+class SceneSource(ABC):
+    """Base class of every data source (synthetic, argoverse, nuscenes, av2, ethucy)."""
+
+    name: str = "source"
+    timing: Timing
+
+    @abstractmethod
+    def work_units(self, split: str) -> Sequence[Hashable]:
+        """The independent pieces of work for `split`, in the order their scenes appear."""
+
+    @abstractmethod
+    def load_unit(self, split: str, unit: Hashable) -> list[Scene]:
+        """The scenes of one work unit (runs in a worker process; must be deterministic)."""
+
+    @abstractmethod
+    def fingerprint(self, split: str) -> dict:
+        """JSON-serialisable description of everything that determines the split's scenes."""
+
+    def has_future(self, split: str) -> bool:
+        """False for splits that ship without ground truth (benchmark test sets)."""
+        return True
+
+
+def file_list_fingerprint(paths: Sequence[str | os.PathLike]) -> list[list]:
+    """[[name, size, mtime_ns], ...] for input files, so an edited or replaced file changes the key."""
+    out = []
+    for p in paths:
+        st = Path(p).stat()
+        out.append([str(p), st.st_size, st.st_mtime_ns])
+    return out

@@ -125,17 +125,24 @@ def _read_shard(path: Path) -> dict[str, np.ndarray] | None:
         return None
 
 
-def _build_unit(args) -> tuple[int, int]:
-    """Worker: load one work unit, validate its scenes, write its shard. Returns (index, n)."""
+def _build_unit(args) -> tuple[int, int, BaseException | None]:
+    """Worker: load one work unit, validate its scenes, write its shard.
+
+    Returns (index, scene count, error). Errors are returned, not raised, so one bad unit does
+    not kill the units running beside it: their shards are finished and reused by the rerun.
+    """
     source, split, index, unit, shard_path, with_future = args
-    scenes = source.load_unit(split, unit)
-    for s in scenes:
-        s.validate(source=f"{source.name}/{split} unit {unit!r}")
-    if scenes:
-        _write_shard(Path(shard_path), pack_scenes(scenes, with_future))
-    else:  # an empty unit (e.g. every file of it skipped) still marks itself done
-        Path(shard_path + ".empty").touch()
-    return index, len(scenes)
+    try:
+        scenes = source.load_unit(split, unit)
+        for s in scenes:
+            s.validate(source=f"{source.name}/{split} unit {unit!r}")
+        if scenes:
+            _write_shard(Path(shard_path), pack_scenes(scenes, with_future))
+        else:  # an empty unit (e.g. every file of it skipped) still marks itself done
+            Path(shard_path + ".empty").touch()
+        return index, len(scenes), None
+    except Exception as err:  # noqa: BLE001 - reported by the parent with the unit named
+        return index, 0, err
 
 
 # ----------------------------------------------------------------------------- build
@@ -178,15 +185,27 @@ def _build(source, split, final: Path, key: str, num_workers: int, progress: boo
                  final.name)
     jobs = [(source, split, i, units[i], shard[i], with_future) for i in todo]
     bar = _progress(len(units), len(units) - len(todo), f"cache {source.name}/{split}", progress)
+    failed: list[tuple[int, BaseException]] = []
     if num_workers > 0 and len(jobs) > 1:
         ctx = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
         with ctx.Pool(min(num_workers, len(jobs))) as pool:
-            for _ in pool.imap_unordered(_build_unit, jobs):
+            for index, _, err in pool.imap_unordered(_build_unit, jobs):
                 bar.update(1)
+                if err is not None:
+                    failed.append((index, err))
     else:
         for job in jobs:
-            _build_unit(job)
+            index, _, err = _build_unit(job)
             bar.update(1)
+            if err is not None:
+                failed.append((index, err))
+    if failed:
+        bar.close()
+        index, err = min(failed, key=lambda f: f[0])
+        raise CacheError(
+            f"building {final.name} failed in {len(failed)} of {len(units)} work units; the first, "
+            f"unit {units[index]!r}: {type(err).__name__}: {err}. The other units' shards are kept "
+            "and reused when you rerun after fixing the cause.") from err
     bar.close()
     _assemble(work, shard, final, key, source, split, with_future)
     shutil.rmtree(work, ignore_errors=True)

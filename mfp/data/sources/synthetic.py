@@ -49,6 +49,7 @@ _M = {name: i for i, name in enumerate(MANEUVERS)}
 SIM_DT = 0.1  # simulation step (s); coarser presets are subsampled
 WARMUP_S = 2.0  # simulated before the first history step so IDM transients settle
 VEHICLE_LENGTH = 4.5
+LEADER_EVERY = 5  # simulation steps between re-derivations of who follows whom
 SLOT = 8.0  # spacing of candidate start positions along a lane (m)
 
 
@@ -423,50 +424,65 @@ class SyntheticGenerator:
         abs_k = np.abs(ag.kappa)
         v_curve = np.where(abs_k > 1e-9, np.sqrt(a_lat / np.maximum(abs_k, 1e-9)), np.inf)
         s_rec = np.empty((s_count, a, n_rec))
-        lat_rec = np.empty((s_count, a, n_rec))
+        rec_steps = warm + np.arange(n_rec) * self.sub
         rows = np.arange(s_count)[:, None]
         s, v = ag.s.copy(), ag.v.copy()
+        leader = np.zeros((s_count, a), np.int64)
+        has_leader = np.zeros((s_count, a), bool)
+        red_active = np.isfinite(ag.red_until) & (ag.red_until > 0)
+        brake_v0 = ag.v0 * ag.brake_factor
+        v_curve_sq = v_curve ** 2
+        inv_sqrt_ab = 1.0 / (2 * np.sqrt(a_max * b_comf))
         rec = 0
         for step in range(n_steps):
             t = step * self.sim_dt
-            frac = _smoothstep((t - ag.lc_start) / ag.lc_dur)
-            lateral = ag.lateral + ag.lc_delta * frac
-            if step >= warm and (step - warm) % self.sub == 0:
-                wander = ag.wander_amp * np.sin(2 * np.pi * ag.wander_freq * t + ag.wander_phase)
-                s_rec[:, :, rec], lat_rec[:, :, rec] = s, lateral + wander
+            if step == rec_steps[rec]:
+                s_rec[:, :, rec] = s
                 rec += 1
                 if rec == n_rec:
                     break
-            # lane for car following switches halfway through a lane change
-            group = ag.group + np.round(ag.lc_delta * frac / ag.lane_width).astype(np.int64)
-            group = np.where(follower, group, -1 - np.arange(a)[None])
-            key = np.where(follower, group * 1e6 + s, np.inf)
-            order = np.argsort(key, axis=1)
-            s_o, v_o, g_o = s[rows, order], v[rows, order], group[rows, order]
-            gap_o = np.full((s_count, a), np.inf)
-            vl_o = np.zeros((s_count, a))
-            same = g_o[:, 1:] == g_o[:, :-1]
-            gap_o[:, :-1] = np.where(same, s_o[:, 1:] - s_o[:, :-1] - VEHICLE_LENGTH, np.inf)
-            vl_o[:, :-1] = np.where(same, v_o[:, 1:], 0.0)
-            gap, v_lead = np.empty_like(gap_o), np.empty_like(vl_o)
-            gap[rows, order], v_lead[rows, order] = gap_o, vl_o
+            if step % LEADER_EVERY == 0:
+                # Who follows whom changes only through lane changes and entries, so the leaders
+                # are re-derived every LEADER_EVERY steps: sort by (lane, s) within each scene
+                # and take the next agent in the same lane. The lane switches halfway through a
+                # lane change.
+                frac = _smoothstep((t - ag.lc_start) / ag.lc_dur)
+                group = ag.group + np.round(ag.lc_delta * frac / ag.lane_width).astype(np.int64)
+                key = np.where(follower, group * 1e6 + s, np.inf)
+                order = np.argsort(key, axis=1)
+                g_o = np.where(np.take_along_axis(follower, order, 1),
+                               np.take_along_axis(group, order, 1), -1)
+                same = np.zeros((s_count, a), bool)
+                same[:, :-1] = (g_o[:, 1:] == g_o[:, :-1]) & (g_o[:, :-1] >= 0)
+                nxt = np.empty_like(order)
+                nxt[:, :-1] = order[:, 1:]
+                nxt[:, -1] = order[:, -1]
+                leader[rows, order] = nxt
+                has_leader[rows, order] = same
+            gap = np.where(has_leader, np.take_along_axis(s, leader, 1) - s - VEHICLE_LENGTH, np.inf)
+            v_lead = np.where(has_leader, np.take_along_axis(v, leader, 1), 0.0)
             # red light: a stopped virtual leader at the stop line, if the agent can still stop
             d_stop = -1.5 - s
-            red = (t < ag.red_until) & (d_stop > 0.5) & (d_stop > v * v / (2 * 5.0)) & (d_stop < gap)
+            red = red_active & (t < ag.red_until) & (d_stop > 0.5) & (d_stop * 10.0 > v * v) & (d_stop < gap)
             gap = np.where(red, d_stop, gap)
             v_lead = np.where(red, 0.0, v_lead)
             # desired speed: braking events and slowing for curves ahead
-            v0 = np.where(t >= ag.brake_time, ag.v0 * ag.brake_factor, ag.v0)
-            allowed = np.where(s < 0, np.sqrt(v_curve ** 2 + 2 * 1.2 * np.maximum(-s, 0)),
+            v0 = np.where(t >= ag.brake_time, brake_v0, ag.v0)
+            allowed = np.where(s < 0, np.sqrt(v_curve_sq + 2.4 * np.maximum(-s, 0.0)),
                                np.where(s <= ag.arc_len, v_curve, np.inf))
             v0 = np.maximum(np.minimum(v0, allowed), 0.1)
-            s_star = s_min + v * ag.headway + v * (v - v_lead) / (2 * np.sqrt(a_max * b_comf))
-            interaction = np.where(np.isfinite(gap), (np.maximum(s_star, 0) / np.maximum(gap, 0.1)) ** 2, 0.0)
-            acc = a_max * (1 - (v / v0) ** 4 - interaction)
-            acc = np.clip(acc, -9.0, a_max)
+            s_star = s_min + v * ag.headway + v * (v - v_lead) * inv_sqrt_ab
+            ratio = np.maximum(s_star, 0) / np.maximum(gap, 0.1)  # 0 without a leader (gap = inf)
+            acc = np.clip(a_max * (1 - (v / v0) ** 4 - ratio * ratio), -9.0, a_max)
             v_new = np.where(ped, ag.v0, np.maximum(v + acc * self.sim_dt, 0.0))
             s = s + 0.5 * (v + v_new) * self.sim_dt
             v = v_new
+        # lateral offsets (lane changes and wander) are kinematic: evaluate them at the recorded times
+        t_rec = (rec_steps * self.sim_dt)[None, None, :]
+        frac = _smoothstep((t_rec - ag.lc_start[..., None]) / ag.lc_dur[..., None])
+        lat_rec = (ag.lateral[..., None] + ag.lc_delta[..., None] * frac
+                   + ag.wander_amp[..., None] * np.sin(2 * np.pi * ag.wander_freq[..., None] * t_rec
+                                                        + ag.wander_phase[..., None]))
         pos, heading = path_pose(ag.anchor[:, :, None, :], ag.theta0[..., None], ag.kappa[..., None],
                                  ag.arc_len[..., None], s_rec)
         pos = pos + lat_rec[..., None] * _unit(heading + np.pi / 2)
@@ -478,10 +494,11 @@ class SyntheticGenerator:
         s_count, a, t_total, _ = xy.shape
         t_h = tm.t_hist
         # Compact the active agents to the front (target stays at 0) so padding is at the end.
-        order = np.argsort(~ag.active, axis=1, kind="stable")
-        take = lambda arr: np.take_along_axis(arr, order.reshape(order.shape + (1,) * (arr.ndim - 2)), 1)  # noqa: E731
-        xy, heading = take(xy), take(heading)
-        kind, active = take(ag.kind), take(ag.active)
+        kind, active = ag.kind, ag.active
+        if (np.diff(active.astype(np.int8), axis=1) > 0).any():  # a gap before a real agent
+            order = np.argsort(~active, axis=1, kind="stable")
+            take = lambda arr: np.take_along_axis(arr, order.reshape(order.shape + (1,) * (arr.ndim - 2)), 1)  # noqa: E731
+            xy, heading, kind, active = take(xy), take(heading), take(kind), take(active)
         n_agents = active.sum(1)
         valid = np.repeat(active[..., None], t_total, -1)
         # late entries: first k history steps unobserved (neighbours only)

@@ -1,0 +1,152 @@
+import math
+import multiprocessing as mp
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from mfp.data.batch import Scene, SceneBatch
+from mfp.data.datamodule import TrajectoryDataModule, rotate_batch
+from mfp.data.frames import to_global_frame_batch
+from mfp.data.sources.base import SceneSource, Timing
+from mfp.data.sources.synthetic import SyntheticSource
+
+
+class ListSource(SceneSource):
+    """Scenes with given agent counts, one work unit per scene."""
+
+    name = "list"
+    timing = Timing(0.1, 20, 30)
+
+    def __init__(self, counts):
+        self.counts = list(counts)
+
+    def work_units(self, split):
+        return list(range(len(self.counts)))
+
+    def load_unit(self, split, unit):
+        a = self.counts[unit]
+        rng = np.random.default_rng(unit)
+        return [Scene(hist=rng.normal(size=(a, 20, 4)).astype(np.float32),
+                      hist_mask=np.ones((a, 20), bool), agent_type=np.ones(a, np.int8),
+                      origin=np.zeros(2), heading=0.0, scene_id=f"{split}-{unit}",
+                      fut=rng.normal(size=(a, 30, 2)).astype(np.float32),
+                      fut_mask=np.ones((a, 30), bool))]
+
+    def fingerprint(self, split):
+        return {"counts": self.counts, "split": split}
+
+
+def test_batches_match_the_contract(tmp_path, small_source):
+    dm = TrajectoryDataModule(small_source, cache_dir=tmp_path, batch_size=32, progress=False)
+    dm.prepare_data()
+    dm.setup("fit")
+    batch = next(iter(dm.train_dataloader()))
+    assert isinstance(batch, SceneBatch)
+    b, a = batch.agent_mask.shape
+    assert b == 32 and batch.hist.shape == (b, a, 20, 4) and batch.fut.shape == (b, a, 30, 2)
+    assert batch.hist.dtype == torch.float32 and batch.hist_mask.dtype == torch.bool
+    assert batch.agent_type.dtype == torch.long and batch.origin.dtype == torch.float64
+    assert batch.agent_mask[:, 0].all() and batch.hist_mask[:, 0, -1].all()
+    batch.validate()
+    val = list(dm.val_dataloader())
+    assert sum(len(v) for v in val) == 64
+    dm.setup("test")
+    assert sum(len(v) for v in dm.test_dataloader()) == 64
+
+
+def test_padding_masks_for_one_and_sixty_agents(tmp_path):
+    dm = TrajectoryDataModule(ListSource([1, 61, 7]), cache_dir=tmp_path, batch_size=3,
+                              splits={"train": "train", "val": None, "test": None, "predict": None},
+                              progress=False)
+    dm.prepare_data()
+    dm.setup("fit")
+    dl = torch.utils.data.DataLoader(dm.datasets["train"], batch_size=3, collate_fn=lambda x: x)
+    batch = next(iter(dl))
+    assert batch.agent_mask.sum(1).tolist() == [1, 61, 7]
+    assert batch.hist.shape[1] == 61
+    assert not batch.hist_mask[0, 1:].any() and (batch.hist[0, 1:] == 0).all()
+    assert not batch.fut_mask[2, 7:].any() and (batch.fut[2, 7:] == 0).all()
+    assert batch.hist_mask[1].all()
+
+
+class CountingSource(SyntheticSource):
+    """Appends a line to a file for every work unit it generates."""
+
+    def __init__(self, counter, **kw):
+        super().__init__(**kw)
+        self.counter = counter
+
+    def load_unit(self, split, unit):
+        with open(self.counter, "a") as f:
+            f.write(f"{split} {unit}\n")
+        return super().load_unit(split, unit)
+
+
+def _rank(rank, root, counter, queue):
+    src = CountingSource(counter, num_scenes={"train": 256, "val": 64, "test": 64}, seed=1,
+                         chunk_size=64)
+    dm = TrajectoryDataModule(src, cache_dir=root, batch_size=16, progress=False)
+    if rank == 0:
+        dm.prepare_data()  # Lightning calls this on local rank 0 only
+    dm.setup("fit")  # every rank
+    queue.put((rank, len(dm.datasets["train"]), len(dm.datasets["val"])))
+
+
+def test_two_ranks_build_each_cache_once(tmp_path):
+    counter = tmp_path / "units.txt"
+    ctx = mp.get_context("spawn")
+    q = ctx.Queue()
+    procs = [ctx.Process(target=_rank, args=(r, tmp_path / "cache", counter, q)) for r in (0, 1)]
+    for p in procs:
+        p.start()
+    for p in procs:
+        p.join(120)
+    results = sorted(q.get(timeout=5) for _ in procs)
+    assert results == [(0, 256, 64), (1, 256, 64)]
+    lines = Path(counter).read_text().split()
+    # every unit generated exactly once across both processes: 4 train, 1 val, 1 test
+    units = list(zip(lines[::2], lines[1::2]))
+    assert len(units) == len(set(units)) == 6
+
+
+def test_rotation_augmentation_keeps_the_global_scene(tmp_path, small_source):
+    dm = TrajectoryDataModule(small_source, cache_dir=tmp_path, batch_size=8, augment_rotation=True,
+                              progress=False)
+    dm.prepare_data()
+    dm.setup("fit")
+    batch = dm.datasets["train"].__getitems__(list(range(8)))
+    angle = torch.linspace(-math.pi, math.pi, 8, dtype=torch.float64)
+    rot = rotate_batch(batch, angle)
+    # distances between agents are unchanged; speeds too
+    d0 = torch.cdist(batch.hist[:, :, -1, :2], batch.hist[:, :, -1, :2])
+    d1 = torch.cdist(rot.hist[:, :, -1, :2], rot.hist[:, :, -1, :2])
+    assert torch.allclose(d0, d1, atol=1e-3)
+    assert torch.allclose(batch.hist[..., 2:].norm(dim=-1), rot.hist[..., 2:].norm(dim=-1), atol=1e-4)
+    # mapping back with the updated frame gives the same global future
+    g0 = to_global_frame_batch(batch.fut[:, 0], batch.origin, batch.heading)
+    g1 = to_global_frame_batch(rot.fut[:, 0], rot.origin, rot.heading)
+    assert (g0 - g1).abs().max() < 1e-3
+    # the training loader really augments, evaluation loaders never do
+    train = next(iter(dm.train_dataloader()))
+    assert not torch.allclose(train.hist[:, 0, 0, 1], torch.zeros(8), atol=0.5)
+    val = next(iter(dm.val_dataloader()))
+    ref = dm.datasets["val"].__getitems__(list(range(len(val))))
+    assert torch.equal(val.hist, ref.hist)
+
+
+def test_setup_without_prepare_builds_on_demand_single_process(tmp_path, small_source):
+    dm = TrajectoryDataModule(small_source, cache_dir=tmp_path, batch_size=16, progress=False)
+    dm.setup("test")
+    assert len(dm.datasets["test"]) == 64
+
+
+@pytest.mark.parametrize("workers", [2])
+def test_dataloader_workers_yield_the_same_batches(tmp_path, small_source, workers):
+    dm0 = TrajectoryDataModule(small_source, cache_dir=tmp_path, batch_size=16, progress=False)
+    dmw = TrajectoryDataModule(small_source, cache_dir=tmp_path, batch_size=16, num_workers=workers,
+                               progress=False, persistent_workers=False)
+    a = [b.hist for b in dm0.val_dataloader()]
+    b = [b.hist for b in dmw.val_dataloader()]
+    assert all(torch.equal(x, y) for x, y in zip(a, b)) and len(a) == len(b)

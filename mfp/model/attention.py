@@ -1,0 +1,146 @@
+"""Selective attention (paper section III-C, "Temporal Selective Attention", and III-D, the
+spatial selective attention of the mode queries), with the paper's Table 5 variants as modes.
+
+With scores `E = Q K^T * scale` (masked entries excluded):
+
+    dense     A = softmax(E)                                 (standard attention)
+    sparse    A = ReLU(E)^2                                  (AST's sparse branch, not renormalised)
+    weighted  A = w_1 softmax(E) + w_2 ReLU(E)^2,  (w_1, w_2) = softmax(two learnable logits)  (AST)
+    selective A = G * softmax(E) + (1 - G) * ReLU(E)^2,
+              G[a, b] = sigmoid(MLP([s_a ; s_b]))            (the paper's pair-wise gate)
+
+then `out = W_o (A V)` with heads merged. Shapes: queries `[B, L_q, D]`, keys/values
+`[B, L_k, D]`, scores `[B, h, L_q, L_k]`, gate `[B, 1, L_q, L_k]`.
+
+The gate MLP is `Linear(2D, H) -> ReLU -> Linear(H, 1)`. Its first layer is split as
+`W [s_a ; s_b] + c = (W_a s_a + c) + W_b s_b`, so the `[B, L_q, L_k, 2D]` concatenation is never
+built: two `[B, L, H]` projections are broadcast-added into the `[B, L_q, L_k, H]` hidden tensor
+(exactly the same function, tested against the naive concatenation).
+
+Open choices resolved:
+- scale `1/sqrt(d_k)` (the paper writes `/d_k`; AST and the standard use the square root).
+- The gate is shared across heads (the paper's `R_i` is built from full-width token features and
+  gives one scalar per pair); its input is the layer-normalised layer input, the same tensor that
+  feeds Q, K, V (`s_a` from the query side, `s_b` from the key side).
+- Gate hidden width `H` defaults to 16 (method.md suggests D/2; the `[B, L_q, L_k, H]` hidden
+  tensor is the only part of the gate that grows with L^2, so we keep it small for speed).
+- The gate's output layer is zero-initialised, so `G = 0.5` everywhere at the start, matching
+  AST's initial `w_1 = w_2 = 0.5`; `weighted` starts from logits (1, 1), also 0.5 / 0.5.
+- The sparse branch is not renormalised (as in AST).
+- Masked entries are exactly 0 in both branches. A query row with no allowed key (for example an
+  unobserved leading step under the causal mask) outputs exactly 0: `build_attention_mask`
+  opens such rows to every key so no softmax ever sees an empty row (no NaN in the forward or
+  backward pass), and the layer zeroes them after the output projection.
+- `dense` runs through `F.scaled_dot_product_attention` (fused kernels); the other modes need
+  the explicit score matrix.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+ATTENTION_MODES: tuple[str, ...] = ("selective", "dense", "sparse", "weighted")
+
+
+class AttentionMask(NamedTuple):
+    """Masks for one attention call, built once per forward and shared by every layer.
+
+    allowed: [B, 1, L_q or 1, L_k] bool, True where a query may attend to a key; rows with no
+        allowed key are opened to every key (their output is zeroed via `rows`).
+    rows: [B, L_q or 1, 1] bool, True for query rows that have at least one allowed key.
+    """
+
+    allowed: Tensor
+    rows: Tensor
+
+
+def build_attention_mask(key_valid: Tensor, causal: bool = False) -> AttentionMask:
+    """Key padding (and optionally causal) mask.
+
+    Args:
+        key_valid: [B, L_k] bool, True for real keys.
+        causal: self-attention over a time-ordered sequence (L_q = L_k): query a sees keys b <= a.
+    """
+    allowed = key_valid[:, None, None, :]
+    if causal:
+        length = key_valid.shape[-1]
+        tril = torch.ones(length, length, dtype=torch.bool, device=key_valid.device).tril()
+        allowed = allowed & tril
+    has_key = allowed.any(dim=-1, keepdim=True)
+    return AttentionMask(allowed=allowed | ~has_key, rows=has_key[:, 0])
+
+
+class SelectiveAttention(nn.Module):
+    """Multi-head attention with a dense / sparse / weighted / selective score map.
+
+    forward(query [B, L_q, D], context [B, L_k, D], mask) -> [B, L_q, D]. For self-attention
+    pass the same tensor twice. Inputs are expected already layer-normalised (pre-norm block).
+    """
+
+    def __init__(
+        self,
+        dim: int,
+        heads: int,
+        mode: str = "selective",
+        *,
+        gate_hidden: int = 16,
+        dropout: float = 0.0,
+        scale: float | None = None,
+    ) -> None:
+        super().__init__()
+        if mode not in ATTENTION_MODES:
+            raise ValueError(f"attention mode {mode!r} is not one of {ATTENTION_MODES}")
+        if dim % heads != 0:
+            raise ValueError(f"width {dim} is not divisible by {heads} heads")
+        self.dim, self.heads, self.mode = dim, heads, mode
+        self.head_dim = dim // heads
+        self.scale = scale if scale is not None else 1.0 / math.sqrt(self.head_dim)
+        self.dropout = dropout
+        self.q = nn.Linear(dim, dim)
+        self.kv = nn.Linear(dim, 2 * dim)
+        self.out = nn.Linear(dim, dim)
+        self.attn_drop = nn.Dropout(dropout)
+        if mode == "selective":
+            self.gate_q = nn.Linear(dim, gate_hidden)  # W_a and the first-layer bias c
+            self.gate_k = nn.Linear(dim, gate_hidden, bias=False)  # W_b
+            self.gate_out = nn.Linear(gate_hidden, 1)
+            nn.init.zeros_(self.gate_out.weight)
+            nn.init.zeros_(self.gate_out.bias)
+        if mode == "weighted":
+            self.mix_logits = nn.Parameter(torch.ones(2))
+
+    def gate(self, query: Tensor, context: Tensor) -> Tensor:
+        """G = sigmoid(MLP([s_a ; s_b])) without the concatenation: [B, 1, L_q, L_k]."""
+        u = self.gate_q(query)  # [B, L_q, H]
+        v = self.gate_k(context)  # [B, L_k, H]
+        hidden = torch.relu(u.unsqueeze(2) + v.unsqueeze(1))  # [B, L_q, L_k, H]
+        return torch.sigmoid(self.gate_out(hidden)).squeeze(-1).unsqueeze(1)
+
+    def forward(self, query: Tensor, context: Tensor, mask: AttentionMask) -> Tensor:
+        b, l_q, _ = query.shape
+        l_k = context.shape[1]
+        q = self.q(query).view(b, l_q, self.heads, self.head_dim).transpose(1, 2)
+        k, v = self.kv(context).view(b, l_k, 2, self.heads, self.head_dim).permute(2, 0, 3, 1, 4)
+        if self.mode == "dense":
+            out = F.scaled_dot_product_attention(
+                q, k, v, attn_mask=mask.allowed,
+                dropout_p=self.dropout if self.training else 0.0, scale=self.scale,
+            )
+        else:
+            scores = (q @ k.transpose(-1, -2)) * self.scale  # [B, h, L_q, L_k]
+            attn = torch.relu(scores).square().masked_fill(~mask.allowed, 0.0)
+            if self.mode != "sparse":
+                dense = scores.masked_fill(~mask.allowed, float("-inf")).softmax(dim=-1)
+                if self.mode == "weighted":
+                    w = self.mix_logits.softmax(dim=0)
+                    attn = w[0] * dense + w[1] * attn
+                else:
+                    attn = attn + self.gate(query, context) * (dense - attn)
+            out = self.attn_drop(attn) @ v
+        out = self.out(out.transpose(1, 2).reshape(b, l_q, self.dim))
+        return out.masked_fill(~mask.rows, 0.0)

@@ -1,0 +1,36 @@
+"""The multimodal trajectory decoder (paper section III-E): "corresponding MLPs are applied to
+decode [E_a] into future trajectories, velocities and multimodal scores".
+
+forward(E_a [B, K, D]) -> {'traj': [B, K, T_f, 2], 'vel': [B, K, T_f, 2], 'logits': [B, K]}
+
+Open choices resolved:
+- Three independent two-layer MLPs (Linear(D, D) -> ReLU -> Linear), one per output.
+- Positions are regressed directly in the target-centric frame (as HiVT does), not as
+  integrated velocities, so the velocity head is a separate, auxiliary prediction.
+- Scores are unnormalised logits; softmax belongs to the loss and the metrics.
+"""
+
+from __future__ import annotations
+
+from torch import Tensor, nn
+
+from mfp.model.layers import MLP
+
+
+class MultimodalHead(nn.Module):
+    """MLPs from mode embeddings to trajectories, velocities and mode logits."""
+
+    def __init__(self, dim: int, t_f: int) -> None:
+        super().__init__()
+        self.t_f = t_f
+        self.traj = MLP(dim, dim, 2 * t_f)
+        self.vel = MLP(dim, dim, 2 * t_f)
+        self.score = MLP(dim, dim, 1)
+
+    def forward(self, modes: Tensor) -> dict[str, Tensor]:
+        b, k, _ = modes.shape
+        return {
+            "traj": self.traj(modes).view(b, k, self.t_f, 2),
+            "vel": self.vel(modes).view(b, k, self.t_f, 2),
+            "logits": self.score(modes).squeeze(-1),
+        }

@@ -1,0 +1,148 @@
+"""The MoE-based frequency-domain filter (paper section III-B), and the history embedding it
+runs on.
+
+`HistoryEmbedding`: unobserved steps are filled from observed ones (leading steps back-filled
+with the first observation, gaps forward-filled with the last one), then an MLP embeds every
+step: hist `[B', T_h, F]` -> E `[B', T_h, C]` (`B' = B * A` agent sequences, `C` the hidden width).
+Filling before the FFT keeps padding from injecting a fake step edge (high-frequency energy) into
+the spectrum and the gate; the attention later masks the filled steps out.
+
+`MoEFrequencyFilter`: E `[B', T_h, C]` -> E_out `[B', T_h, C]`. Per agent and channel, with
+`mu`, `sigma` the mean and (population) standard deviation over time:
+
+    X   = rFFT_t((E - mu) / sigma)                       [B', F, C],  F = T_h // 2 + 1
+    G   = mean_c |X|                                      [B', F]      (paper eq. for G)
+    W   = softmax(Linear(G))                              [B', N]      (paper eq. for W)
+    Y   = sum_i W_i * (M_i . X)                           masked spectra, weighted
+    out = irFFT(Y, n = T_h) * sigma + mu
+
+Open choices resolved (method.md section 1):
+- Bands are fixed, uniform and non-trainable: the reference code's "learnable" boundaries get no
+  gradient. They partition the non-DC bins 1..F-1 (`edges_k = 1 + floor(k (F-1) / N)`), because
+  the mean is removed before and restored after the transform: a DC-only expert would carry
+  nothing. N is therefore clamped to F - 1 (T_h = 5 gives F = 3 and at most 2 experts); with
+  no non-DC bin (T_h = 1) the filter is the identity.
+- Instance normalisation as in the FreqMoE reference (population variance + 1e-5, so T_h = 1 and
+  constant series are safe). It makes the gate scale-invariant; because the mixing is linear,
+  sigma cancels in the output, which is `mu + sum_i W_i P_i (E - mu)` with `P_i` the band-i
+  projection. Uniform gates therefore give `mu + (E - mu) / N` (the reference's 1/N
+  attenuation is kept; the next layers absorb the scale).
+- The gate is a single Linear(F, N), as the paper writes (the reference uses a 2-layer MLP);
+  one gate vector per agent, shared across channels and bins.
+- rFFT and irFFT(n = T_h) are applied as exact real DFT matrices (float buffers): T_h is at most
+  a few dozen steps, where a matmul is faster than an FFT call, and the graph stays plain
+  matmuls for export. Tests check them against `torch.fft.rfft` / `torch.fft.irfft`.
+- `|X|` uses `sqrt(re^2 + im^2 + 1e-12)` so the gradient stays finite at the (zero) DC bin.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor, nn
+
+from mfp.model.layers import MLP
+
+
+def fill_unobserved(hist: Tensor, hist_mask: Tensor) -> Tensor:
+    """Replace unobserved steps with the last earlier observation, or the first observation
+    for steps before it. Fully unobserved sequences keep step 0 (zeros for padding).
+
+    hist [..., T, F], hist_mask [..., T] bool -> [..., T, F]
+    """
+    t = hist.shape[-2]
+    steps = torch.arange(t, device=hist.device)
+    earlier = torch.ones(t, t, dtype=torch.bool, device=hist.device).tril()  # [t, s]: s <= t
+    candidates = torch.where(hist_mask.unsqueeze(-2) & earlier, steps, -1)  # [..., T, T]
+    last_seen = candidates.amax(dim=-1)  # [..., T], -1 before the first observation
+    first_seen = hist_mask.to(torch.uint8).argmax(dim=-1, keepdim=True)  # [..., 1]
+    source = torch.where(last_seen >= 0, last_seen, first_seen)
+    return hist.gather(-2, source.unsqueeze(-1).expand(hist.shape))
+
+
+class HistoryEmbedding(nn.Module):
+    """Fill unobserved steps, then embed each step with an MLP.
+
+    forward(hist [B', T_h, F], hist_mask [B', T_h]) -> [B', T_h, C]
+    """
+
+    def __init__(self, in_features: int, channels: int) -> None:
+        super().__init__()
+        self.mlp = MLP(in_features, channels, channels)
+
+    def forward(self, hist: Tensor, hist_mask: Tensor) -> Tensor:
+        return self.mlp(fill_unobserved(hist, hist_mask))
+
+
+def dft_matrices(length: int) -> tuple[Tensor, Tensor]:
+    """Real matrices of rFFT and irFFT(n=length) on the stacked [real; imaginary] spectrum.
+
+    Returns forward [2F, T] (X = forward @ x) and inverse [T, 2F] (x = inverse @ X).
+    """
+    bins = length // 2 + 1
+    f = torch.arange(bins, dtype=torch.float64)[:, None]
+    t = torch.arange(length, dtype=torch.float64)[None, :]
+    angle = 2 * math.pi * f * t / length  # [F, T]
+    forward = torch.cat([angle.cos(), -angle.sin()], dim=0)
+    # irFFT counts every bin but DC and Nyquist twice (Hermitian symmetry).
+    weight = torch.full((bins, 1), 2.0, dtype=torch.float64)
+    weight[0] = 1.0
+    if length % 2 == 0:
+        weight[-1] = 1.0
+    inverse = torch.cat([weight * angle.cos(), -weight * angle.sin()], dim=0).T / length
+    return forward.float(), inverse.float()
+
+
+def uniform_bands(bins: int, num_experts: int) -> Tensor:
+    """[N, F] 0/1 masks: N uniform, non-overlapping bands covering bins 1..F-1."""
+    ac_bins = bins - 1
+    n = max(1, min(num_experts, ac_bins))
+    masks = torch.zeros(n, bins)
+    for k in range(n):
+        lo = 1 + (k * ac_bins) // n
+        hi = 1 + ((k + 1) * ac_bins) // n
+        masks[k, lo:hi] = 1.0
+    return masks
+
+
+class MoEFrequencyFilter(nn.Module):
+    """Mixture of band-mask experts over the rFFT of each channel (see the module docstring).
+
+    forward(e [B', T_h, C], gates [B', N] or None) -> [B', T_h, C]; `gates` overrides the
+    learned gate (used by tests and analysis).
+    """
+
+    def __init__(self, seq_len: int, num_experts: int = 3, eps: float = 1e-5) -> None:
+        super().__init__()
+        self.seq_len = seq_len
+        self.bins = seq_len // 2 + 1
+        self.eps = eps
+        forward, inverse = dft_matrices(seq_len)
+        bands = uniform_bands(self.bins, num_experts)
+        dc = torch.zeros(self.bins)
+        dc[0] = 1.0
+        self.register_buffer("dft", forward, persistent=False)
+        self.register_buffer("idft", inverse, persistent=False)
+        self.register_buffer("bands", bands, persistent=False)
+        self.register_buffer("dc", dc, persistent=False)
+        self.num_experts = bands.shape[0]
+        self.gate = nn.Linear(self.bins, self.num_experts)
+
+    def expert_gates(self, spectrum: Tensor) -> Tensor:
+        """softmax(Linear(mean_c |X|)): spectrum [B', 2F, C] -> [B', N]."""
+        re, im = spectrum[..., : self.bins, :], spectrum[..., self.bins :, :]
+        magnitude = (re.square() + im.square() + 1e-12).sqrt().mean(dim=-1)
+        return self.gate(magnitude).softmax(dim=-1)
+
+    def forward(self, e: Tensor, gates: Tensor | None = None) -> Tensor:
+        mu = e.mean(dim=-2, keepdim=True)
+        centred = e - mu
+        sigma = (centred.square().mean(dim=-2, keepdim=True) + self.eps).sqrt()
+        spectrum = self.dft @ (centred / sigma)  # [B', 2F, C]
+        if gates is None:
+            gates = self.expert_gates(spectrum)
+        # Masks partition the bins, so the expert mixture is one gain per bin.
+        gain = gates @ self.bands + self.dc  # [B', F]
+        gain = torch.cat([gain, gain], dim=-1).unsqueeze(-1)  # [B', 2F, 1]
+        return (self.idft @ (spectrum * gain)) * sigma + mu

@@ -1,0 +1,68 @@
+"""Building blocks shared by the temporal and spatial parts: a two-layer MLP and the pre-norm
+transformer block around `SelectiveAttention`.
+
+The paper says only "stacked selective attention layers"; the block layout is the standard
+pre-norm one used by AST and most trajectory transformers (HiVT, QCNet):
+
+    x = x + Dropout(Attn(LN(x), LN(context)))        # context = x for self-attention
+    x = x + Dropout(FFN(LN(x)))                       # FFN: Linear(D, m*D) -> GELU -> Linear(m*D, D)
+
+Open choices resolved here: FFN expansion `ffn_mult` (default 4, as in HiVT/QCNet; the paper gives
+none) and GELU in the FFN. Cross-attention normalises queries and context with separate
+LayerNorms so each side keeps its own statistics.
+"""
+
+from __future__ import annotations
+
+from torch import Tensor, nn
+
+from mfp.model.attention import AttentionMask, SelectiveAttention
+
+
+class MLP(nn.Sequential):
+    """Linear(in, hidden) -> ReLU -> Linear(hidden, out), applied over the last axis."""
+
+    def __init__(self, in_dim: int, hidden: int, out_dim: int) -> None:
+        super().__init__(nn.Linear(in_dim, hidden), nn.ReLU(), nn.Linear(hidden, out_dim))
+
+
+class AttentionBlock(nn.Module):
+    """Pre-norm attention + feed-forward block.
+
+    forward(x [B, L_q, D], mask, context [B, L_k, D] or None) -> [B, L_q, D]
+    """
+
+    def __init__(
+        self,
+        dim: int,
+        heads: int,
+        mode: str = "selective",
+        *,
+        cross: bool = False,
+        ffn_mult: int = 4,
+        gate_hidden: int = 16,
+        dropout: float = 0.0,
+    ) -> None:
+        super().__init__()
+        self.norm_q = nn.LayerNorm(dim)
+        self.norm_kv = nn.LayerNorm(dim) if cross else None
+        self.attn = SelectiveAttention(dim, heads, mode, gate_hidden=gate_hidden, dropout=dropout)
+        self.norm_ff = nn.LayerNorm(dim)
+        self.ffn = nn.Sequential(
+            nn.Linear(dim, ffn_mult * dim),
+            nn.GELU(),
+            nn.Dropout(dropout),
+            nn.Linear(ffn_mult * dim, dim),
+        )
+        self.drop = nn.Dropout(dropout)
+
+    def forward(self, x: Tensor, mask: AttentionMask, context: Tensor | None = None) -> Tensor:
+        q = self.norm_q(x)
+        if context is None:
+            kv = q
+        else:
+            assert self.norm_kv is not None, "built without cross=True"
+            kv = self.norm_kv(context)
+        x = x + self.drop(self.attn(q, kv, mask))
+        return x + self.drop(self.ffn(self.norm_ff(x)))
+

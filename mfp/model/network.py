@@ -1,0 +1,115 @@
+"""MFPNet: the paper's full network (section III, Fig. 2) assembled from its parts.
+
+    hist [B, A, T_h, F] --HistoryEmbedding--> E [B*A, T_h, D]
+        --MoEFrequencyFilter (or identity)--> E_out [B*A, T_h, D]
+        --TemporalEncoder (points + trends, TSAM)--> E_h [B, A, D]  (+ agent type, + target flag)
+        --SocialEncoder--> nodes [B, A, D]
+        --ModeQueryDecoder (SSAM)--> E_a [B, K, D]
+        --MultimodalHead--> traj [B, K, T_f, 2], vel [B, K, T_f, 2], logits [B, K]
+
+Predictions are for the target agent (index 0) in the target-centric frame.
+
+Every ablation of the paper's Tables 4 and 5 is a constructor value:
+    filter='none'                    w/o frequency filter (identity on the same embedding)
+    trend=False                      w/o temporal trends
+    temporal_attention='dense'       w/o TSAM
+    spatial_attention='dense'        w/o SSAM
+    temporal_attention = spatial_attention in {'dense', 'sparse', 'weighted', 'selective'}
+                                     Table 5's attention variants
+
+Open choices resolved (beyond those in each part's docstring):
+- Agent classes enter as a learnable type embedding added to each agent node before social
+  attention (the paper speaks of "heterogeneous agents" but gives no mechanism), and the
+  target gets a learnable flag embedding so the social layers can tell it apart from
+  neighbours without breaking their permutation symmetry.
+- Every agent of the padded batch runs through the temporal encoder (no data-dependent gather,
+  hence no host-device sync); padded agents are masked as keys in every later attention.
+- Defaults: width 64 (C = D = D_p), 4 heads, 2 temporal layers per branch, 2 social and 2
+  mode-query layers (the "2 spatial layers"), 3 experts, patch 4 / stride 2 (10 Hz presets;
+  use 2 / 1 at 2 Hz), FFN expansion 4, gate hidden width 16, dropout 0.1.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor, nn
+
+from mfp.data.batch import SceneBatch
+from mfp.model.attention import ATTENTION_MODES
+from mfp.model.decoder import MultimodalHead
+from mfp.model.frequency import HistoryEmbedding, MoEFrequencyFilter
+from mfp.model.spatial import ModeQueryDecoder, SocialEncoder
+from mfp.model.temporal import TemporalEncoder
+
+FILTERS: tuple[str, ...] = ("moe", "none")
+
+
+class MFPNet(nn.Module):
+    """forward(batch: SceneBatch) -> {'traj' [B, K, T_f, 2], 'vel' [B, K, T_f, 2], 'logits' [B, K]}"""
+
+    def __init__(
+        self,
+        *,
+        t_h: int = 20,
+        t_f: int = 30,
+        num_modes: int = 6,
+        in_features: int = 4,
+        num_agent_types: int = 5,
+        hidden: int = 64,
+        heads: int = 4,
+        temporal_layers: int = 2,
+        social_layers: int = 2,
+        mode_layers: int = 2,
+        experts: int = 3,
+        patch_len: int = 4,
+        patch_stride: int = 2,
+        filter: str = "moe",
+        trend: bool = True,
+        temporal_attention: str = "selective",
+        spatial_attention: str = "selective",
+        social_attention: str = "dense",
+        ffn_mult: int = 4,
+        gate_hidden: int = 16,
+        dropout: float = 0.1,
+    ) -> None:
+        super().__init__()
+        if filter not in FILTERS:
+            raise ValueError(f"filter {filter!r} is not one of {FILTERS}")
+        for name, value in [("temporal_attention", temporal_attention),
+                            ("spatial_attention", spatial_attention),
+                            ("social_attention", social_attention)]:
+            if value not in ATTENTION_MODES:
+                raise ValueError(f"{name}={value!r} is not one of {ATTENTION_MODES}")
+        if min(t_h, t_f, num_modes) < 1:
+            raise ValueError(f"t_h ({t_h}), t_f ({t_f}) and num_modes ({num_modes}) must be >= 1")
+        self.t_h, self.t_f, self.num_modes, self.in_features = t_h, t_f, num_modes, in_features
+        shared = dict(ffn_mult=ffn_mult, gate_hidden=gate_hidden, dropout=dropout)
+        self.embed = HistoryEmbedding(in_features, hidden)
+        self.filter = MoEFrequencyFilter(t_h, experts) if filter == "moe" else nn.Identity()
+        self.temporal = TemporalEncoder(
+            hidden, t_h, heads, temporal_layers, temporal_attention,
+            trend=trend, patch_len=patch_len, patch_stride=patch_stride, **shared,
+        )
+        self.type_embed = nn.Embedding(num_agent_types, hidden)
+        self.target_embed = nn.Parameter(torch.zeros(hidden))
+        self.social = SocialEncoder(hidden, heads, social_layers, social_attention, **shared)
+        self.modes = ModeQueryDecoder(hidden, num_modes, heads, mode_layers, spatial_attention,
+                                      **shared)
+        self.head = MultimodalHead(hidden, t_f)
+
+    def forward(self, batch: SceneBatch) -> dict[str, Tensor]:
+        hist, hist_mask, agent_mask = batch.hist, batch.hist_mask, batch.agent_mask
+        b, a, t_h, f = hist.shape
+        if t_h != self.t_h or f != self.in_features:
+            raise ValueError(
+                f"MFPNet was built for histories [*, *, {self.t_h}, {self.in_features}] "
+                f"(t_h, in_features) but got hist {tuple(hist.shape)}; set model.t_h / "
+                "model.in_features to the data set's values."
+            )
+        steps_valid = hist_mask.reshape(b * a, t_h)
+        e = self.filter(self.embed(hist.reshape(b * a, t_h, f), steps_valid))
+        nodes = self.temporal(e, steps_valid).view(b, a, -1)
+        is_target = (torch.arange(a, device=nodes.device) == 0).to(nodes.dtype).unsqueeze(-1)
+        nodes = nodes + self.type_embed(batch.agent_type) + is_target * self.target_embed
+        nodes = self.social(nodes, agent_mask)
+        return self.head(self.modes(nodes, agent_mask, anchor=nodes[:, 0]))

@@ -1,0 +1,114 @@
+"""Trend-aware temporal selective attention, TSAM (paper section III-C).
+
+Two branches per agent, each a `TemporalBranch`:
+- points: one token per history step, the filtered embedding E_out `[B', T_h, D]`;
+- trends: one token per sliding window, from `TrendPatcher` `[B', N_p, D]`.
+Each branch adds learnable position embeddings, appends a learnable summary token
+(`S_i` of shape `[B', P_i + 1, D]`), and runs a stack of causal attention blocks
+(`AttentionBlock`: pre-norm, residual, feed-forward). The summary tokens of both branches are
+fused by an MLP into one node per agent, E_h `[B', D]`.
+
+Open choices resolved:
+- The "+1" token is a summary token placed last: under the causal mask it is the only position
+  that sees every step, and its final state is the branch's "last state" the paper aggregates.
+  It is always a valid key/query; padded steps and invalid windows are masked keys.
+- Position embeddings are per branch (the paper assigns "different learnable position tokens"
+  to the two sequences), initialised N(0, 0.02^2); the summary token likewise.
+- Fusion: `MLP(concat(z_point, z_trend))`, Linear(2D, D) -> ReLU -> Linear(D, D); without the
+  trend branch (`trend=False`, the "w/o temporal trends" ablation) the MLP takes z_point alone.
+- A final LayerNorm closes each branch (pre-norm stacks leave the residual stream
+  unnormalised).
+- Trend width D_p equals the model width D.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor, nn
+
+from mfp.model.attention import build_attention_mask
+from mfp.model.layers import MLP, AttentionBlock
+from mfp.model.trend import TrendPatcher
+
+
+class TemporalBranch(nn.Module):
+    """Position embeddings + appended summary token + causal attention stack.
+
+    encode(tokens [B', L, D], valid [B', L]) -> every token's state [B', L + 1, D]
+    forward(tokens, valid) -> the summary state [B', D]
+    """
+
+    def __init__(
+        self,
+        dim: int,
+        length: int,
+        heads: int,
+        layers: int,
+        mode: str,
+        *,
+        ffn_mult: int = 4,
+        gate_hidden: int = 16,
+        dropout: float = 0.0,
+    ) -> None:
+        super().__init__()
+        self.pos = nn.Parameter(torch.randn(length, dim) * 0.02)
+        self.summary = nn.Parameter(torch.randn(dim) * 0.02)
+        self.blocks = nn.ModuleList(
+            AttentionBlock(dim, heads, mode, ffn_mult=ffn_mult, gate_hidden=gate_hidden,
+                           dropout=dropout)
+            for _ in range(layers)
+        )
+        self.norm = nn.LayerNorm(dim)
+
+    def encode(self, tokens: Tensor, valid: Tensor) -> Tensor:
+        n = tokens.shape[0]
+        summary = self.summary.expand(n, 1, -1)
+        x = torch.cat([tokens + self.pos, summary], dim=1)
+        key_valid = torch.cat([valid, valid.new_ones(n, 1)], dim=1)
+        mask = build_attention_mask(key_valid, causal=True)
+        for block in self.blocks:
+            x = block(x, mask)
+        return self.norm(x)
+
+    def forward(self, tokens: Tensor, valid: Tensor) -> Tensor:
+        return self.encode(tokens, valid)[:, -1]
+
+
+class TemporalEncoder(nn.Module):
+    """Point and trend branches fused into one node per agent.
+
+    forward(e [B', T_h, D] filtered embedding, valid [B', T_h] observed steps) -> E_h [B', D]
+    """
+
+    def __init__(
+        self,
+        dim: int,
+        seq_len: int,
+        heads: int = 4,
+        layers: int = 2,
+        mode: str = "selective",
+        *,
+        trend: bool = True,
+        patch_len: int = 4,
+        patch_stride: int = 2,
+        ffn_mult: int = 4,
+        gate_hidden: int = 16,
+        dropout: float = 0.0,
+    ) -> None:
+        super().__init__()
+        branch = dict(ffn_mult=ffn_mult, gate_hidden=gate_hidden, dropout=dropout)
+        self.points = TemporalBranch(dim, seq_len, heads, layers, mode, **branch)
+        self.patcher: TrendPatcher | None = None
+        self.trends: TemporalBranch | None = None
+        if trend:
+            self.patcher = TrendPatcher(dim, dim, seq_len, patch_len, patch_stride)
+            self.trends = TemporalBranch(dim, self.patcher.num_patches, heads, layers, mode,
+                                         **branch)
+        self.fuse = MLP(dim * (2 if trend else 1), dim, dim)
+
+    def forward(self, e: Tensor, valid: Tensor) -> Tensor:
+        z = self.points(e, valid)
+        if self.patcher is not None and self.trends is not None:
+            patches, patch_valid = self.patcher(e, valid)
+            z = torch.cat([z, self.trends(patches, patch_valid)], dim=-1)
+        return self.fuse(z)

@@ -1,0 +1,26 @@
+import pytest
+import torch
+
+from mfp.model.decoder import MultimodalHead
+
+
+@pytest.mark.parametrize(("k", "t_f"), [(1, 30), (6, 30), (5, 12), (10, 12)])
+def test_head_shapes(k: int, t_f: int) -> None:
+    head = MultimodalHead(16, t_f)
+    out = head(torch.randn(3, k, 16))
+    assert out["traj"].shape == (3, k, t_f, 2)
+    assert out["vel"].shape == (3, k, t_f, 2)
+    assert out["logits"].shape == (3, k)
+
+
+def test_modes_are_decoded_independently() -> None:
+    head = MultimodalHead(16, 12)
+    modes = torch.randn(2, 5, 16)
+    changed = modes.clone()
+    changed[:, 2] += 1.0
+    a, b = head(modes), head(changed)
+    for key in ("traj", "vel", "logits"):
+        moved = (a[key] - b[key]).abs().flatten(2).amax(-1) if a[key].dim() > 2 \
+            else (a[key] - b[key]).abs()
+        assert (moved[:, 2] > 0).all()
+        assert torch.equal(moved[:, [0, 1, 3, 4]], torch.zeros(2, 4))

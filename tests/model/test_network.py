@@ -1,0 +1,199 @@
+import pytest
+import torch
+
+from mfp.data.batch import SceneBatch, collate_scenes
+from mfp.model.network import MFPNet
+
+PRESETS = {
+    "10hz": dict(t_h=20, t_f=30, patch_len=4, patch_stride=2),
+    "2hz": dict(t_h=5, t_f=12, patch_len=2, patch_stride=1),
+}
+SMALL = dict(hidden=16, heads=2, gate_hidden=8, ffn_mult=2, dropout=0.0)
+ABLATIONS = {
+    "no_filter": dict(filter="none"),
+    "no_trend": dict(trend=False),
+    "no_tsam": dict(temporal_attention="dense"),
+    "no_ssam": dict(spatial_attention="dense"),
+    "dense": dict(temporal_attention="dense", spatial_attention="dense"),
+    "sparse": dict(temporal_attention="sparse", spatial_attention="sparse"),
+    "weighted": dict(temporal_attention="weighted", spatial_attention="weighted"),
+}
+
+
+def _net(preset: str = "10hz", **kw) -> MFPNet:
+    torch.manual_seed(0)
+    return MFPNet(**{**PRESETS[preset], **SMALL, **kw}).eval()
+
+
+def _steps(preset: str) -> tuple[int, int]:
+    return PRESETS[preset]["t_h"], PRESETS[preset]["t_f"]
+
+
+def _count(model: torch.nn.Module) -> int:
+    return sum(p.numel() for p in model.parameters())
+
+
+def _close(a: dict, b: dict, atol: float = 1e-5) -> None:
+    for key in ("traj", "vel", "logits"):
+        torch.testing.assert_close(a[key], b[key], atol=atol, rtol=1e-5)
+
+
+@pytest.mark.parametrize("k", [1, 5, 6, 10])
+@pytest.mark.parametrize("preset", list(PRESETS))
+def test_output_shapes(preset: str, k: int, scene) -> None:
+    t_h, t_f = _steps(preset)
+    batch = collate_scenes([scene(a, t_h, t_f, seed=a) for a in (3, 8)])
+    out = _net(preset, num_modes=k)(batch)
+    assert out["traj"].shape == (2, k, t_f, 2)
+    assert out["vel"].shape == (2, k, t_f, 2)
+    assert out["logits"].shape == (2, k)
+    assert all(torch.isfinite(v).all() for v in out.values())
+
+
+@pytest.mark.parametrize(("preset", "k"), [("10hz", 6), ("2hz", 5)])
+def test_default_width_runs(preset: str, k: int, scene) -> None:
+    t_h, t_f = _steps(preset)
+    model = MFPNet(**PRESETS[preset], num_modes=k).eval()
+    out = model(collate_scenes([scene(17, t_h, t_f)]))
+    assert out["traj"].shape == (1, k, t_f, 2)
+
+
+@pytest.mark.parametrize("preset", list(PRESETS))
+def test_padded_agents_change_nothing(preset: str, scene) -> None:
+    t_h, t_f = _steps(preset)
+    model = _net(preset)
+    small = scene(4, t_h, t_f, seed=1)
+    alone = model(collate_scenes([small]))
+    padded = collate_scenes([small, scene(11, t_h, t_f, seed=2)])
+    # padding agents hold garbage too: masks alone must keep them out
+    garbage = padded.hist.clone()
+    garbage[0, 4:] = torch.randn_like(garbage[0, 4:]) * 100
+    batched = model(padded.replace(hist=garbage))
+    _close({k: v[:1] for k, v in batched.items()}, alone)
+
+
+@pytest.mark.parametrize("preset", list(PRESETS))
+def test_padded_steps_change_nothing(preset: str, scene) -> None:
+    t_h, t_f = _steps(preset)
+    model = _net(preset)
+    batch = collate_scenes([scene(6, t_h, t_f, seed=3, missing=3)])
+    assert not batch.hist_mask.all()
+    noisy = torch.where(batch.hist_mask[..., None], batch.hist, torch.randn_like(batch.hist) * 100)
+    _close(model(batch.replace(hist=noisy)), model(batch))
+
+
+@pytest.mark.parametrize("num_agents", [1, 60])
+def test_single_agent_and_crowded_scenes(num_agents: int, scene) -> None:
+    model = _net()
+    out = model(collate_scenes([scene(num_agents, 20, 30), scene(5, 20, 30, seed=4)]))
+    assert out["traj"].shape == (2, 6, 30, 2)
+    assert all(torch.isfinite(v).all() for v in out.values())
+
+
+@pytest.mark.parametrize("preset", list(PRESETS))
+def test_neighbour_permutation_leaves_prediction_unchanged(preset: str, scene) -> None:
+    t_h, t_f = _steps(preset)
+    model = _net(preset)
+    batch = collate_scenes([scene(9, t_h, t_f, seed=5)])
+    perm = torch.cat([torch.zeros(1, dtype=torch.long), 1 + torch.randperm(8)])
+    assert not torch.equal(perm, torch.arange(9))
+    shuffled = batch.replace(
+        hist=batch.hist[:, perm], hist_mask=batch.hist_mask[:, perm],
+        agent_mask=batch.agent_mask[:, perm], agent_type=batch.agent_type[:, perm],
+    )
+    _close(model(shuffled), model(batch))
+
+
+def test_target_is_not_interchangeable_with_a_neighbour(scene) -> None:
+    model = _net()
+    batch = collate_scenes([scene(5, 20, 30, seed=6, missing=0)])
+    swap = torch.tensor([1, 0, 2, 3, 4])
+    swapped = batch.replace(hist=batch.hist[:, swap], agent_type=batch.agent_type[:, swap])
+    assert not torch.allclose(model(swapped)["traj"], model(batch)["traj"], atol=1e-4)
+
+
+def _trained_gates(model: torch.nn.Module) -> torch.nn.Module:
+    """Give zero-initialised gate outputs random weights, as after some training (at init the
+    selective gate is exactly 0.5, the same mix as `weighted`'s initial scalars)."""
+    for module in model.modules():
+        if hasattr(module, "gate_out"):
+            torch.nn.init.normal_(module.gate_out.weight)
+    return model
+
+
+def _shared_weights(src: torch.nn.Module, dst: torch.nn.Module) -> None:
+    """Copy every parameter whose name and shape both models share."""
+    own = dst.state_dict()
+    dst.load_state_dict(
+        {k: v for k, v in src.state_dict().items() if k in own and own[k].shape == v.shape},
+        strict=False,
+    )
+
+
+@pytest.mark.parametrize("name", list(ABLATIONS))
+def test_each_ablation_changes_the_computation(name: str, scene) -> None:
+    full = _trained_gates(_net())
+    ablated = _net(**ABLATIONS[name])
+    _shared_weights(full, ablated)
+    if name != "sparse":  # the sparse variant keeps every parameter; it differs in output only
+        assert _count(ablated) != _count(full)
+    batch = collate_scenes([scene(5, 20, 30, seed=7), scene(3, 20, 30, seed=8)])
+    out_full, out_ablated = full(batch), ablated(batch)
+    assert not torch.allclose(out_full["traj"], out_ablated["traj"], atol=1e-5)
+    ablated.train()
+    loss = sum(v.square().mean() for v in ablated(batch).values())
+    loss.backward()
+    assert torch.isfinite(loss)
+    assert all(torch.isfinite(p.grad).all() for p in ablated.parameters())
+
+
+def test_gradients_reach_every_parameter(scene) -> None:
+    # zero-initialised gate outputs pass no gradient to the gate's first layer at step 0
+    model = _trained_gates(_net()).train()
+    scenes = [scene(6, 20, 30, seed=s) for s in range(3)]
+    for i, s in enumerate(scenes):
+        s.agent_type[:] = (i * 2 + torch.arange(6).numpy()) % 5  # every agent class occurs
+    out = model(collate_scenes(scenes))
+    loss = out["traj"].abs().mean() + out["vel"].abs().mean() + out["logits"].logsumexp(-1).mean()
+    loss.backward()
+    missing = [n for n, p in model.named_parameters() if p.grad is None or not p.grad.abs().sum() > 0]
+    assert missing == []
+
+
+def test_bad_configuration_is_rejected(scene) -> None:
+    with pytest.raises(ValueError, match="filter"):
+        MFPNet(filter="fft")
+    with pytest.raises(ValueError, match="temporal_attention"):
+        MFPNet(temporal_attention="softmax")
+    with pytest.raises(ValueError, match="t_h"):
+        _net("10hz")(collate_scenes([scene(3, 5, 12)]))
+
+
+class _TensorInputs(torch.nn.Module):
+    """MFPNet behind a tensors-only signature, the form torch.export traces."""
+
+    def __init__(self, model: MFPNet) -> None:
+        super().__init__()
+        self.model = model
+
+    def forward(self, hist, hist_mask, agent_mask, agent_type):
+        b = hist.shape[0]
+        batch = SceneBatch(hist=hist, hist_mask=hist_mask, agent_mask=agent_mask,
+                           agent_type=agent_type, origin=hist.new_zeros(b, 2),
+                           heading=hist.new_zeros(b), scene_id=[], maneuver=agent_type[:, 0])
+        out = self.model(batch)
+        return out["traj"], out["vel"], out["logits"]
+
+
+def test_forward_has_no_data_dependent_control_flow(scene) -> None:
+    """torch.export refuses `.item()` and branches on tensor values (host-device syncs on a
+    GPU); tracing with symbolic batch and agent axes proves the forward has neither."""
+    wrapped = _TensorInputs(_net())
+    batch = collate_scenes([scene(5, 20, 30), scene(3, 20, 30, seed=1)])
+    args = (batch.hist, batch.hist_mask, batch.agent_mask, batch.agent_type)
+    dims = {0: torch.export.Dim("B", min=1, max=1024), 1: torch.export.Dim("A", min=1, max=512)}
+    exported = torch.export.export(wrapped, args, dynamic_shapes=(dims,) * 4, strict=False)
+    other = collate_scenes([scene(9, 20, 30, seed=s) for s in range(3)])
+    other_args = (other.hist, other.hist_mask, other.agent_mask, other.agent_type)
+    for got, want in zip(exported.module()(*other_args), wrapped(*other_args), strict=True):
+        torch.testing.assert_close(got, want, atol=1e-5, rtol=1e-5)

@@ -1,0 +1,345 @@
+"""Training losses of the paper's decoder section: L_total = alpha L_reg + beta L_cls + gamma L_patch.
+
+- **L_reg** (point level, as in HiVT / MTR, which the paper cites): winner-takes-all over the K
+  modes. The best mode is the one with the smallest mean displacement over the valid future
+  steps, chosen without gradient (ties: the lower mode index). On that mode: smooth-L1 or Laplace
+  NLL on the positions, plus the same on the velocities when the model outputs `vel`. Ground-truth
+  velocities are finite differences of `fut` divided by `dt`; the first one starts from the
+  frame origin, which is the target's current position in the target-centric frame.
+- **L_cls**: cross-entropy of the mode logits against the best mode, or, with
+  `soft_temperature`, against `softmax(-displacement / temperature)` over the modes.
+- **L_patch** (`shared/method.md` section 2, PS loss): on the best mode, both trajectories are
+  divided by a fixed per-axis `scale` and cut into patches along time; per patch and axis,
+  `L_corr = 1 - Pearson`, `L_var = KL(softmax(gt patch) || softmax(pred patch))` (softmax is
+  shift-invariant, so this is the paper's softmax of mean-removed patches) and
+  `L_mean = |mean gt - mean pred|`, each averaged over the valid patches; `L_patch` is their sum.
+
+Choices the paper leaves open, and how we resolved them:
+
+- L_patch is the plain sum of the three terms, as in the paper's equation; the PS-loss
+  reference's gradient-norm weighting (GDW) needs the model's last layer and is not part of the
+  paper's loss. `corr_weight` / `var_weight` / `mean_weight` allow fixed re-weighting.
+- Patch length: a fixed `patch_len`, or `None` for the reference's Fourier-adaptive choice
+  (`p = min((T_f // f*) // 2, patch_len_max)`, f* the dominant non-DC frequency of the
+  ground truth in the batch). Stride defaults to `p // 2`. Guards: `2 <= p <= T_f`, `s >= 1`; for
+  T_f = 12 this gives p = 6, s = 3, three patches. A horizon shorter than two steps has no patch
+  and the term is 0. `cover_tail` adds one patch aligned to the last step when the stride leaves
+  a remainder (T_f = 30, p = 15, s = 7).
+- Missing future steps: a patch counts only if all of its steps are valid; samples without a
+  valid step are left out of every term (and a batch with none gives exactly 0).
+- Epsilons: `sigma = sqrt(var + sigma_eps)` keeps the gradient of the standard deviation finite
+  at zero variance (a bare sqrt gives inf * 0 = NaN); `corr_eps` (the reference's 1e-5) on both
+  sides of the Pearson ratio makes a constant patch count as perfectly correlated. With the
+  default `sigma_eps = 1e-12` an exact hit costs at most `1e-12 / (var + 1e-5)` per patch (below
+  1e-6), and its gradient is ~0. The patch loss is computed in float32 whatever the autocast dtype
+  so `sigma_eps` cannot underflow.
+- Regression reduction: per-step loss summed over x and y, averaged over all valid steps of the
+  batch.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+REG_TYPES = ("smooth_l1", "laplace")
+
+
+def target_future(fut: torch.Tensor, fut_mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The target's future `[B, T_f, 2]` and mask `[B, T_f]` from either those shapes or the
+    batch's `[B, A, T_f, 2]` / `[B, A, T_f]` (target at agent index 0)."""
+    if fut.ndim == 4:
+        fut = fut[:, 0]
+    if fut_mask.ndim == 3:
+        fut_mask = fut_mask[:, 0]
+    if fut.ndim != 3 or fut.shape[-1] != 2 or tuple(fut_mask.shape) != tuple(fut.shape[:2]):
+        raise ValueError(f"expected fut [B, T_f, 2] and fut_mask [B, T_f] (or with an agent axis), "
+                         f"got {tuple(fut.shape)} and {tuple(fut_mask.shape)}")
+    return fut, fut_mask.to(torch.bool)
+
+
+@torch.no_grad()
+def mode_displacement(traj: torch.Tensor, fut: torch.Tensor, fut_mask: torch.Tensor) -> torch.Tensor:
+    """Mean displacement of every mode over the valid steps, `[B, K]` (0 with no valid step)."""
+    dist = torch.linalg.vector_norm(traj.detach() - fut[:, None], dim=-1)  # [B, K, T]
+    m = fut_mask[:, None].to(dist.dtype)
+    return (dist * m).sum(-1) / m.sum(-1).clamp_min(1.0)
+
+
+def best_mode(traj: torch.Tensor, fut: torch.Tensor, fut_mask: torch.Tensor) -> torch.Tensor:
+    """Winner-takes-all index `[B]`: smallest mean displacement, the lower index on ties."""
+    return mode_displacement(traj, fut, fut_mask).argmin(-1)
+
+
+def _gather_mode(x: torch.Tensor, best: torch.Tensor) -> torch.Tensor:
+    """`x[b, best[b]]` for `x` [B, K, ...]."""
+    return x[torch.arange(x.shape[0], device=x.device), best]
+
+
+def velocity_targets(
+    fut: torch.Tensor, fut_mask: torch.Tensor, dt: float
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Finite-difference velocities `[B, T_f, 2]` and their validity `[B, T_f]`.
+
+    Step t uses `fut[t] - fut[t-1]`, with `fut[-1]` the origin (the target's current position in
+    the target-centric frame); it is valid when both positions are.
+    """
+    if dt is None or dt <= 0:
+        raise ValueError(f"dt must be the positive future step in seconds (0.5 for nuScenes, "
+                         f"0.1 for Argoverse), got {dt!r}")
+    prev = torch.cat([torch.zeros_like(fut[:, :1]), fut[:, :-1]], dim=1)
+    prev_ok = torch.cat([torch.ones_like(fut_mask[:, :1]), fut_mask[:, :-1]], dim=1)
+    return (fut - prev) / dt, fut_mask & prev_ok
+
+
+def regression_loss(
+    pred: torch.Tensor,
+    gt: torch.Tensor,
+    mask: torch.Tensor,
+    reg_type: str = "smooth_l1",
+    scale: torch.Tensor | None = None,
+    smooth_l1_beta: float = 1.0,
+    laplace_eps: float = 1e-6,
+) -> torch.Tensor:
+    """Point-level loss of one mode per sample: `pred`, `gt` [B, T, 2], `mask` [B, T].
+
+    `reg_type="laplace"` needs `scale` [B, T, 2] (the Laplace b, clamped at `laplace_eps`) and
+    gives the NLL `log(2b) + |gt - pred| / b`. Summed over x, y; mean over valid steps.
+    """
+    if reg_type == "smooth_l1":
+        per = F.smooth_l1_loss(pred, gt, reduction="none", beta=smooth_l1_beta)
+    elif reg_type == "laplace":
+        if scale is None:
+            raise ValueError("reg_type='laplace' needs the Laplace scale: the model output must "
+                             "carry 'scale' (and 'vel_scale' when it outputs 'vel'), [B, K, T_f, 2]")
+        b = scale.clamp_min(laplace_eps)
+        per = torch.log(2 * b) + (gt - pred).abs() / b
+    else:
+        raise ValueError(f"reg_type must be one of {REG_TYPES}, got {reg_type!r}")
+    m = mask.to(per.dtype)
+    return (per.sum(-1) * m).sum() / m.sum().clamp_min(1.0)
+
+
+def classification_loss(
+    logits: torch.Tensor,
+    best: torch.Tensor,
+    sample_mask: torch.Tensor,
+    displacement: torch.Tensor | None = None,
+    soft_temperature: float | None = None,
+) -> torch.Tensor:
+    """Cross-entropy of `logits` [B, K] against the best mode `best` [B], over samples in
+    `sample_mask` [B]; with `soft_temperature`, the target is `softmax(-displacement / T)`."""
+    logp = F.log_softmax(logits.float(), dim=-1)
+    if soft_temperature is None:
+        per = -logp.gather(1, best[:, None]).squeeze(1)
+    else:
+        if displacement is None or soft_temperature <= 0:
+            raise ValueError("soft targets need the mode displacements and a positive temperature")
+        q = torch.softmax(-displacement.detach().float() / soft_temperature, dim=-1)
+        per = -(q * logp).sum(-1)
+    m = sample_mask.to(per.dtype)
+    return (per * m).sum() / m.sum().clamp_min(1.0)
+
+
+def patch_size(
+    t_f: int,
+    patch_len: int | None = None,
+    patch_stride: int | None = None,
+    gt: torch.Tensor | None = None,
+    gt_mask: torch.Tensor | None = None,
+    patch_len_max: int = 24,
+) -> tuple[int, int]:
+    """Patch length and stride for a horizon of `t_f` steps, guarded to `2 <= p <= t_f`, `s >= 1`.
+
+    `patch_len=None` picks the reference's Fourier-adaptive length from `gt` [B, T_f, 2]: the
+    dominant non-DC frequency f* of the amplitude spectrum averaged over the samples with complete
+    futures and both axes, `p = min((t_f // f*) // 2, patch_len_max)`; f* = 1 when no sample is
+    complete. Call only with `t_f >= 2`.
+    """
+    if patch_len is None:
+        f_star = 1
+        if gt is not None and t_f >= 3:
+            full = gt_mask.all(-1) if gt_mask is not None else torch.ones(
+                gt.shape[0], dtype=torch.bool, device=gt.device)
+            if bool(full.any()):
+                amp = torch.fft.rfft(gt[full].detach().float(), dim=1).abs().mean(dim=(0, 2))
+                amp[0] = 0
+                f_star = max(int(amp.argmax()), 1)
+        patch_len = min((t_f // f_star) // 2, patch_len_max)
+    p = min(max(int(patch_len), 2), t_f)
+    s = max(int(patch_stride) if patch_stride is not None else p // 2, 1)
+    return p, s
+
+
+def _patchify(x: torch.Tensor, p: int, s: int, cover_tail: bool) -> torch.Tensor:
+    """[B, T, ...] -> [B, Np, ..., p] along time, optionally with a patch ending at the last step."""
+    patches = x.unfold(1, p, s)
+    t = x.shape[1]
+    if cover_tail and (t - p) % s != 0:
+        patches = torch.cat([patches, x[:, t - p:].movedim(1, -1).unsqueeze(1)], dim=1)
+    return patches
+
+
+def patch_structural_loss(
+    pred: torch.Tensor,
+    gt: torch.Tensor,
+    mask: torch.Tensor,
+    scale: torch.Tensor | Sequence[float] | float = 1.0,
+    patch_len: int | None = None,
+    patch_stride: int | None = None,
+    patch_len_max: int = 24,
+    cover_tail: bool = False,
+    corr_eps: float = 1e-5,
+    sigma_eps: float = 1e-12,
+    weights: tuple[float, float, float] = (1.0, 1.0, 1.0),
+) -> dict[str, torch.Tensor]:
+    """The PS loss of one mode per sample: `pred`, `gt` [B, T_f, 2], `mask` [B, T_f].
+
+    Returns `patch` (weighted sum) and its parts `patch_corr`, `patch_var`, `patch_mean`, each a
+    0-d float32 tensor (see the module docstring for the definition and the guards).
+    """
+    pred32, gt32 = pred.float(), gt.float()
+    scale_t = torch.as_tensor(scale, dtype=torch.float32, device=pred.device)
+    x, y = pred32 / scale_t, gt32 / scale_t
+    t_f = x.shape[1]
+    zero = x.sum() * 0.0  # keeps the graph connected when nothing counts
+    if t_f < 2:
+        return {"patch": zero, "patch_corr": zero, "patch_var": zero, "patch_mean": zero}
+    p, s = patch_size(t_f, patch_len, patch_stride, y, mask, patch_len_max)
+    xp = _patchify(x, p, s, cover_tail)  # [B, Np, 2, p]
+    yp = _patchify(y, p, s, cover_tail)
+    ok = _patchify(mask.to(torch.bool), p, s, cover_tail).all(-1)  # [B, Np]
+    w = ok[..., None].expand(-1, -1, xp.shape[2]).to(torch.float32)  # [B, Np, 2]
+    n = w.sum().clamp_min(1.0)  # no valid patch: every weight is 0 and each term is exactly 0
+
+    mu_x, mu_y = xp.mean(-1), yp.mean(-1)
+    dx, dy = xp - mu_x[..., None], yp - mu_y[..., None]
+    var_x, var_y = (dx * dx).mean(-1), (dy * dy).mean(-1)
+    cov = (dx * dy).mean(-1)
+    sigma_x, sigma_y = torch.sqrt(var_x + sigma_eps), torch.sqrt(var_y + sigma_eps)
+    rho = (cov + corr_eps) / (sigma_x * sigma_y + corr_eps)
+    corr = 1.0 - rho
+
+    log_q = F.log_softmax(xp, dim=-1)
+    log_p = F.log_softmax(yp, dim=-1)
+    var = (log_p.exp() * (log_p - log_q)).sum(-1)
+
+    mean = (mu_y - mu_x).abs()
+
+    def avg(v: torch.Tensor) -> torch.Tensor:
+        return (v * w).sum() / n
+
+    parts = {"patch_corr": avg(corr), "patch_var": avg(var), "patch_mean": avg(mean)}
+    total = weights[0] * parts["patch_corr"] + weights[1] * parts["patch_var"] + \
+        weights[2] * parts["patch_mean"]
+    return {"patch": total, **parts}
+
+
+class TrajectoryLoss(nn.Module):
+    """alpha * L_reg + beta * L_cls + gamma * L_patch from the model output and the target future.
+
+    `forward(output, fut, fut_mask)`: `output` holds `traj` [B, K, T_f, 2], `logits` [B, K] and
+    optionally `vel` [B, K, T_f, 2] (and `scale` / `vel_scale` for the Laplace NLL); `fut`,
+    `fut_mask` are the target's future ([B, T_f, 2] / [B, T_f], or the batch's agent-major
+    tensors, of which agent 0 is used). Returns a dict of 0-d tensors: `loss` (the total), `reg`,
+    `cls`, `patch` and the parts `reg_pos`, `reg_vel`, `patch_corr`, `patch_var`, `patch_mean`.
+    A term whose weight is 0 (gamma = 0 is the paper's "w/o patch loss" row) is still reported,
+    computed without gradient, and is not part of `loss`.
+    """
+
+    def __init__(
+        self,
+        alpha: float = 1.0,
+        beta: float = 1.0,
+        gamma: float = 1.0,
+        reg_type: str = "smooth_l1",
+        smooth_l1_beta: float = 1.0,
+        laplace_eps: float = 1e-6,
+        vel_weight: float = 1.0,
+        dt: float | None = None,
+        soft_temperature: float | None = None,
+        patch_len: int | None = None,
+        patch_stride: int | None = None,
+        patch_len_max: int = 24,
+        cover_tail: bool = False,
+        scale: Sequence[float] | float = (1.0, 1.0),
+        corr_weight: float = 1.0,
+        var_weight: float = 1.0,
+        mean_weight: float = 1.0,
+        corr_eps: float = 1e-5,
+        sigma_eps: float = 1e-12,
+    ) -> None:
+        super().__init__()
+        if reg_type not in REG_TYPES:
+            raise ValueError(f"reg_type must be one of {REG_TYPES}, got {reg_type!r}")
+        if dt is not None and dt <= 0:
+            raise ValueError(f"dt must be positive seconds per future step, got {dt!r}")
+        self.alpha, self.beta, self.gamma = float(alpha), float(beta), float(gamma)
+        self.reg_type, self.smooth_l1_beta, self.laplace_eps = reg_type, smooth_l1_beta, laplace_eps
+        self.vel_weight, self.dt, self.soft_temperature = float(vel_weight), dt, soft_temperature
+        self.patch_kwargs = dict(
+            patch_len=patch_len, patch_stride=patch_stride, patch_len_max=patch_len_max,
+            cover_tail=cover_tail, corr_eps=corr_eps, sigma_eps=sigma_eps,
+            weights=(float(corr_weight), float(var_weight), float(mean_weight)),
+        )
+        scale_t = torch.as_tensor(scale, dtype=torch.float32).reshape(-1)
+        if scale_t.numel() not in (1, 2) or not bool((scale_t > 0).all()):
+            raise ValueError(f"scale must be one or two positive numbers (per-axis std of the "
+                             f"future coordinates), got {scale!r}")
+        self.register_buffer("scale", scale_t.expand(2).clone(), persistent=False)
+
+    def _reg(self, output: Mapping[str, torch.Tensor], fut, fut_mask, best) -> dict[str, torch.Tensor]:
+        laplace = self.reg_type == "laplace"
+        traj = _gather_mode(output["traj"], best).float()
+        pos_scale = _gather_mode(output["scale"], best).float() if laplace and "scale" in output else None
+        kw = dict(reg_type=self.reg_type, smooth_l1_beta=self.smooth_l1_beta,
+                  laplace_eps=self.laplace_eps)
+        pos = regression_loss(traj, fut, fut_mask, scale=pos_scale, **kw)
+        vel = output.get("vel")
+        if vel is None or self.vel_weight == 0:
+            return {"reg": pos, "reg_pos": pos, "reg_vel": torch.zeros_like(pos)}
+        if self.dt is None:
+            raise ValueError("the model outputs 'vel', so TrajectoryLoss needs dt (seconds per "
+                             "future step: 0.5 for nuScenes, 0.1 for Argoverse)")
+        v_gt, v_mask = velocity_targets(fut, fut_mask, self.dt)
+        v_scale = (_gather_mode(output["vel_scale"], best).float()
+                   if laplace and "vel_scale" in output else None)
+        v = regression_loss(_gather_mode(vel, best).float(), v_gt, v_mask, scale=v_scale, **kw)
+        return {"reg": pos + self.vel_weight * v, "reg_pos": pos, "reg_vel": v}
+
+    def forward(
+        self, output: Mapping[str, torch.Tensor], fut: torch.Tensor, fut_mask: torch.Tensor
+    ) -> dict[str, torch.Tensor]:
+        fut, fut_mask = target_future(fut, fut_mask)
+        # Invalid steps are zero by the batch contract; enforce it so a NaN there cannot leak
+        # through the masked sums (0 * NaN = NaN).
+        fut = torch.where(fut_mask[..., None], fut.float(), 0.0)
+        traj = output["traj"]
+        if traj.ndim != 4 or (traj.shape[0], *traj.shape[2:]) != tuple(fut.shape):
+            raise ValueError(f"output['traj'] must be [B, K, T_f, 2] matching fut {tuple(fut.shape)}, "
+                             f"got {tuple(traj.shape)}")
+        disp = mode_displacement(traj.float(), fut, fut_mask)
+        best = disp.argmin(-1)
+        has_future = fut_mask.any(-1)
+
+        def term(weight: float, fn):
+            if weight == 0:
+                with torch.no_grad():
+                    return fn()
+            return fn()
+
+        out: dict[str, torch.Tensor] = {}
+        out.update(term(self.alpha, lambda: self._reg(output, fut, fut_mask, best)))
+        out["cls"] = term(self.beta, lambda: classification_loss(
+            output["logits"], best, has_future, disp, self.soft_temperature))
+        out.update(term(self.gamma, lambda: patch_structural_loss(
+            _gather_mode(traj, best), fut, fut_mask, self.scale, **self.patch_kwargs)))
+        total = torch.zeros((), dtype=torch.float32, device=fut.device)
+        for weight, name in ((self.alpha, "reg"), (self.beta, "cls"), (self.gamma, "patch")):
+            if weight != 0:
+                total = total + weight * out[name]
+        out["loss"] = total
+        return out

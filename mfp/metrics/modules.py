@@ -1,0 +1,234 @@
+"""Stateful torchmetrics wrappers over `functional.py`, and the per-dataset metric sets.
+
+Each metric keeps a `sum` and a `count` state (float64, `dist_reduce_fx="sum"`), so a value
+accumulated over many batches, or over DDP ranks, is the exact sample mean over all of them; the
+maths lives in the `_per_sample_*` helpers of `functional.py`, which are what the tests check
+against hand-computed values and the official evaluators.
+
+Every metric has the same `update(pred, gt, probs=None, valid=None)` signature ([B, K, T, 2],
+[B, T, 2], [B, K], [B, T]), so one `MetricCollection.update` call feeds a whole set;
+`GroupedMetric` additionally takes `group` [B] (e.g. `batch.maneuver` or
+`batch.agent_type[:, 0]`), which the plain metrics ignore.
+
+`build_metrics` turns off torchmetrics' compute groups: they merge metrics whose states happen to
+be equal after the first batch (MR_5 and MR_10 on a batch where both miss equally often), which
+would silently report one metric's value under the other's name from then on.
+"""
+
+from __future__ import annotations
+
+from abc import abstractmethod
+from collections.abc import Callable, Sequence
+from functools import partial
+
+import torch
+from torchmetrics import Metric, MetricCollection
+
+from mfp.metrics import functional as F
+
+__all__ = [
+    "MinADE",
+    "MinFDE",
+    "MissRate",
+    "BrierMinFDE",
+    "BrierMinADE",
+    "GroupedMetric",
+    "build_metrics",
+]
+
+PerSample = Callable[..., tuple[torch.Tensor, torch.Tensor]]
+
+
+class _SampleMean(Metric):
+    """Mean over samples of the per-sample value given by `per_sample_fn()`."""
+
+    is_differentiable = False
+    higher_is_better = False
+    full_state_update = False
+
+    def __init__(self, **kwargs) -> None:
+        super().__init__(**kwargs)
+        self.add_state("sum", torch.zeros((), dtype=torch.float64), dist_reduce_fx="sum")
+        self.add_state("count", torch.zeros((), dtype=torch.float64), dist_reduce_fx="sum")
+
+    @abstractmethod
+    def per_sample_fn(self) -> PerSample:
+        """`fn(pred=, gt=, probs=, valid=) -> (values [B], counts [B] bool)` with this config."""
+
+    def update(
+        self,
+        pred: torch.Tensor,
+        gt: torch.Tensor,
+        probs: torch.Tensor | None = None,
+        valid: torch.Tensor | None = None,
+    ) -> None:
+        values, counts = self.per_sample_fn()(pred=pred.detach(), gt=gt.detach(), probs=probs,
+                                              valid=valid)
+        w = counts.to(torch.float64)
+        self.sum += (values.to(torch.float64) * w).sum()
+        self.count += w.sum()
+
+    def compute(self) -> torch.Tensor:
+        return (self.sum / self.count).to(torch.get_default_dtype())
+
+
+class MinADE(_SampleMean):
+    """minADE_k; `best_by="ade"` independent minimum (nuScenes), `"fde"` min-FDE mode (Argoverse)."""
+
+    def __init__(self, k: int, best_by: str = "ade", **kwargs) -> None:
+        super().__init__(**kwargs)
+        self.k, self.best_by = int(k), best_by
+
+    def per_sample_fn(self) -> PerSample:
+        return partial(F._per_sample_min_ade, k=self.k, best_by=self.best_by)
+
+
+class MinFDE(_SampleMean):
+    """minFDE_k."""
+
+    def __init__(self, k: int, **kwargs) -> None:
+        super().__init__(**kwargs)
+        self.k = int(k)
+
+    def per_sample_fn(self) -> PerSample:
+        return partial(F._per_sample_min_fde, k=self.k)
+
+
+class MissRate(_SampleMean):
+    """MR_k; `mode="endpoint"` minFDE > threshold (Argoverse), `"max"` max error >= threshold in
+    every top-k mode (nuScenes)."""
+
+    def __init__(self, k: int, threshold: float = 2.0, mode: str = "endpoint", **kwargs) -> None:
+        super().__init__(**kwargs)
+        self.k, self.threshold, self.mode = int(k), float(threshold), mode
+
+    def per_sample_fn(self) -> PerSample:
+        return partial(F._per_sample_miss, k=self.k, threshold=self.threshold, mode=self.mode)
+
+
+class BrierMinFDE(_SampleMean):
+    """brier-minFDE_k (needs `probs`)."""
+
+    def __init__(self, k: int, **kwargs) -> None:
+        super().__init__(**kwargs)
+        self.k = int(k)
+
+    def per_sample_fn(self) -> PerSample:
+        return partial(F._per_sample_brier, k=self.k, of="fde")
+
+
+class BrierMinADE(_SampleMean):
+    """brier-minADE_k (needs `probs`)."""
+
+    def __init__(self, k: int, **kwargs) -> None:
+        super().__init__(**kwargs)
+        self.k = int(k)
+
+    def per_sample_fn(self) -> PerSample:
+        return partial(F._per_sample_brier, k=self.k, of="ade")
+
+
+class GroupedMetric(Metric):
+    """Per-group means of one per-sample metric (`per_sample_fn()` of a metric above), reported
+    as `{name}/{group name}`.
+
+    `group` [B] long holds indices into `groups`; samples with a label outside `0..G-1` (such as
+    the -1 of an unknown manoeuvre) are left out. Groups that saw no sample are left out of the
+    result rather than reported as NaN. An update without `group` changes nothing, so a
+    collection built with groups still works on batches that carry no label.
+    """
+
+    is_differentiable = False
+    higher_is_better = False
+    full_state_update = False
+
+    def __init__(self, per_sample: PerSample, name: str, groups: Sequence[str], **kwargs) -> None:
+        super().__init__(**kwargs)
+        if not groups:
+            raise ValueError("GroupedMetric needs at least one group name")
+        self.per_sample, self.name, self.groups = per_sample, name, tuple(groups)
+        g = len(self.groups)
+        self.add_state("sum", torch.zeros(g, dtype=torch.float64), dist_reduce_fx="sum")
+        self.add_state("count", torch.zeros(g, dtype=torch.float64), dist_reduce_fx="sum")
+
+    def update(
+        self,
+        pred: torch.Tensor,
+        gt: torch.Tensor,
+        probs: torch.Tensor | None = None,
+        valid: torch.Tensor | None = None,
+        group: torch.Tensor | None = None,
+    ) -> None:
+        if group is None:
+            return
+        values, counts = self.per_sample(pred=pred.detach(), gt=gt.detach(), probs=probs,
+                                         valid=valid)
+        group = group.to(device=values.device, dtype=torch.long).reshape(-1)
+        if group.shape[0] != values.shape[0]:
+            raise ValueError(f"group must have one label per sample ({values.shape[0]}), "
+                             f"got shape {tuple(group.shape)}")
+        known = counts & (group >= 0) & (group < len(self.groups))
+        w = known.to(torch.float64)
+        idx = group.clamp(0, len(self.groups) - 1)
+        self.sum.index_add_(0, idx, values.to(torch.float64) * w)
+        self.count.index_add_(0, idx, w)
+
+    def compute(self) -> dict[str, torch.Tensor]:
+        dtype = torch.get_default_dtype()
+        return {
+            f"{self.name}/{g}": (self.sum[i] / self.count[i]).to(dtype)
+            for i, g in enumerate(self.groups)
+            if self.count[i] > 0
+        }
+
+
+CONVENTIONS = ("argoverse", "nuscenes")
+
+
+def _metric_set(convention: str, ks: Sequence[int]) -> dict[str, Callable[[], _SampleMean]]:
+    """Metric name -> constructor for one convention (see `build_metrics`)."""
+    out: dict[str, Callable[[], _SampleMean]] = {}
+    for k in ks:
+        k = int(k)
+        if convention == "argoverse":
+            out[f"minADE_{k}"] = partial(MinADE, k, best_by="fde")
+            out[f"minFDE_{k}"] = partial(MinFDE, k)
+            out[f"MR_{k}"] = partial(MissRate, k, mode="endpoint")
+            out[f"brierFDE_{k}"] = partial(BrierMinFDE, k)
+        elif convention == "nuscenes":
+            out[f"minADE_{k}"] = partial(MinADE, k, best_by="ade")
+            out[f"minFDE_{k}"] = partial(MinFDE, k)
+            out[f"MR_{k}"] = partial(MissRate, k, mode="max")
+            out[f"brierFDE_{k}"] = partial(BrierMinFDE, k)
+        else:
+            raise ValueError(f"unknown metric convention {convention!r}; expected one of "
+                             f"{CONVENTIONS} (set it in the dataset config)")
+    return out
+
+
+def build_metrics(
+    convention: str,
+    ks: Sequence[int],
+    prefix: str = "",
+    groups: Sequence[str] | None = None,
+) -> MetricCollection:
+    """The metric set of a dataset convention, named like `{prefix}minFDE_6`.
+
+    - `"argoverse"` (K = 6): `minADE_k` of the min-FDE mode, `minFDE_k`, endpoint `MR_k`
+      (> 2 m), `brierFDE_k`.
+    - `"nuscenes"` (K = 5, 10): independent `minADE_k` and `minFDE_k`, `MR_k` by max pointwise
+      error (>= 2 m), and `brierFDE_k` (the Argoverse definition, for the paper's ablation
+      table, which reports b-minFDE_5 on nuScenes).
+
+    With `groups` (names, e.g. `mfp.data.batch.MANEUVERS`), every metric also gets a
+    breakdown `{prefix}{name}/{group}` fed by `update(..., group=labels)`.
+    Call as `metrics.update(traj, gt, probs=probs, valid=valid, group=labels)`.
+    """
+    if not ks:
+        raise ValueError("ks must list at least one K (e.g. [6] for Argoverse, [5, 10] for nuScenes)")
+    makers = _metric_set(convention, ks)
+    members: dict[str, Metric] = {name: make() for name, make in makers.items()}
+    if groups:
+        for name, make in makers.items():
+            members[f"{name}_by_group"] = GroupedMetric(make().per_sample_fn(), name, groups)
+    return MetricCollection(members, prefix=prefix or None, compute_groups=False)

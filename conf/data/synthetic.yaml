@@ -19,3 +19,9 @@ num_workers: 0               # memory-mapped caches batch in the main process at
 preprocess_workers: 2
 augment_rotation: false
 verify: full
+# metric convention and modes: Argoverse-style evaluation (K = 6, best mode by endpoint)
+convention: argoverse
+ks: [6]
+num_modes: 6
+main_metric: val/minFDE_6
+seed: ${seed}                # training order (size-bucketed batches); the scenes use source.seed

@@ -5,3 +5,4 @@ root_dir: ${oc.env:MFP_ROOT,.}
 data_dir: ${paths.root_dir}/data
 cache_dir: ${paths.data_dir}/cache
 log_dir: ${paths.root_dir}/logs
+output_dir: ${hydra:runtime.output_dir}   # this run (or multirun job) directory

@@ -115,14 +115,20 @@ def _write_shard(path: Path, arrays: dict[str, np.ndarray]) -> None:
     os.replace(tmp, path)
 
 
-def _read_shard(path: Path) -> dict[str, np.ndarray] | None:
-    """The shard's arrays, or None if it is damaged (a zip CRC or header failure)."""
+def _shard_done(path: str) -> bool:
+    """True if the unit's shard exists and opens; a damaged shard is removed so it is redone."""
+    if Path(path + ".empty").exists():
+        return True
+    if not Path(path).exists():
+        return False
     try:
         with np.load(path, allow_pickle=False) as z:
-            return {k: z[k] for k in z.files}
-    except Exception as err:  # noqa: BLE001 - any failure to read means: redo this shard
-        log.warning("cache shard %s is damaged (%s); it will be rebuilt", path, err)
-        return None
+            z["offsets"]  # noqa: B018 - reading a member checks the archive's structure
+        return True
+    except Exception as err:  # noqa: BLE001 - any failure means: redo this unit
+        log.warning("shard %s of an interrupted build is damaged (%s); redoing it", path, err)
+        Path(path).unlink()
+        return False
 
 
 def _build_unit(args) -> tuple[int, int, BaseException | None]:
@@ -178,8 +184,7 @@ def _build(source, split, final: Path, key: str, num_workers: int, progress: boo
     work = final.with_name(".build-" + final.name)
     work.mkdir(parents=True, exist_ok=True)
     shard = [str(work / f"shard-{i:06d}.npz") for i in range(len(units))]
-    todo = [i for i in range(len(units))
-            if not (Path(shard[i]).exists() or Path(shard[i] + ".empty").exists())]
+    todo = [i for i in range(len(units)) if not _shard_done(shard[i])]
     if len(todo) < len(units):
         log.info("reusing %d finished shards of an interrupted build of %s", len(units) - len(todo),
                  final.name)
@@ -215,21 +220,29 @@ def _build(source, split, final: Path, key: str, num_workers: int, progress: boo
 def _progress(total: int, done: int, desc: str, enabled: bool):
     from tqdm.auto import tqdm
 
-    return tqdm(total=total, initial=done, desc=desc, unit="unit", disable=not enabled, leave=False)
+    return tqdm(total=total, initial=done, desc=desc, unit="unit", leave=False,
+                disable=True if not enabled else None)  # None: off when not a terminal
 
 
 def _assemble(work: Path, shards: list[str], final: Path, key: str, source, split: str,
               with_future: bool) -> None:
-    """Concatenate the shards into the final contiguous arrays, atomically."""
+    """Concatenate the shards into the final contiguous arrays, atomically.
+
+    Streams one array of one shard at a time, so assembling a cache never needs more memory
+    than its largest shard array (a full Argoverse train split is gigabytes).
+    """
     parts = []
     for path in shards:
         if Path(path + ".empty").exists():
             continue
-        arrays = _read_shard(Path(path))
-        if arrays is None:  # damaged after all: redo just that unit
+        try:
+            z = np.load(path, allow_pickle=False)
+            z["offsets"]  # noqa: B018 - touch one member so a damaged archive fails here
+        except Exception as err:  # noqa: BLE001 - a damaged shard: drop it so the rerun redoes it
             Path(path).unlink(missing_ok=True)
-            raise CacheError(f"shard {path} of {final.name} was damaged; rerun to rebuild it")
-        parts.append(arrays)
+            raise CacheError(f"shard {path} of {final.name} is damaged ({err}); it was removed, "
+                             "rerun to rebuild it") from err
+        parts.append(z)
     if not parts:
         raise CacheError(
             f"{source.name}/{split} produced no scenes: check data.root and the split definition "
@@ -238,26 +251,34 @@ def _assemble(work: Path, shards: list[str], final: Path, key: str, source, spli
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
     names = list(AGENT_ARRAYS if with_future else AGENT_ARRAYS[:2] + AGENT_ARRAYS[4:]) + list(SCENE_ARRAYS)
-    n_agents = sum(int(p["offsets"][-1]) for p in parts)
-    id_len = max(p["scene_id"].dtype.itemsize for p in parts)
+    counts = np.concatenate([np.diff(z["offsets"]) for z in parts])
+    offsets = np.zeros(len(counts) + 1, np.int64)
+    np.cumsum(counts, out=offsets[1:])
+    n_scenes, n_agents = len(counts), int(offsets[-1])
+    np.save(tmp / "offsets.npy", offsets)
     for name in names:
         if name == "offsets":
-            counts = np.concatenate([np.diff(p["offsets"]) for p in parts])
-            out = np.zeros(len(counts) + 1, np.int64)
-            np.cumsum(counts, out=out[1:])
-            np.save(tmp / "offsets.npy", out)
             continue
+        per_scene = name in SCENE_ARRAYS
         first = parts[0][name]
-        dtype = np.dtype(f"S{id_len}") if name == "scene_id" else first.dtype
-        rows = sum(len(p[name]) for p in parts)
+        dtype = first.dtype
+        if name == "scene_id":
+            dtype = np.dtype(f"S{max(z['scene_id'].dtype.itemsize for z in parts)}")
+        rows = n_scenes if per_scene else n_agents
         mm = np.lib.format.open_memmap(tmp / f"{name}.npy", mode="w+", dtype=dtype,
                                        shape=(rows,) + first.shape[1:])
         at = 0
-        for p in parts:
-            mm[at:at + len(p[name])] = p[name]
-            at += len(p[name])
+        for z in parts:
+            block = z[name]
+            mm[at:at + len(block)] = block
+            at += len(block)
+            del block
+        if at != rows:
+            raise CacheError(f"shards of {final.name} disagree on the length of {name}")
         mm.flush()
         del mm
+    for z in parts:
+        z.close()
     files = {p.name: {"bytes": p.stat().st_size, "sha256": _sha256(p)} for p in sorted(tmp.glob("*.npy"))}
     t = source.timing
     manifest = {
@@ -266,7 +287,7 @@ def _assemble(work: Path, shards: list[str], final: Path, key: str, source, spli
         "source": source.name,
         "split": split,
         "fingerprint": source.fingerprint(split),
-        "num_scenes": int(sum(len(p["heading"]) for p in parts)),
+        "num_scenes": int(n_scenes),
         "num_agents": int(n_agents),
         "has_future": bool(with_future),
         "timing": {"dt": t.dt, "t_hist": t.t_hist, "t_fut": t.t_fut},

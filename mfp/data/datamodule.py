@@ -64,6 +64,61 @@ class RandomRotation:
         return rotate_batch(batch, angle)
 
 
+class SizeBucketBatchSampler(torch.utils.data.Sampler[list[int]]):
+    """Batches of scenes with similar agent counts, so padding costs little.
+
+    Padding every scene to the batch's largest agent count makes the model run over empty agent
+    slots: with 1-61 agents per scene a random batch is about 3x padding. For training, indices
+    are shuffled, cut into pools of `pool_batches` batches, each pool sorted by agent count and
+    cut into batches, and the batches shuffled again (the length-grouping of NLP loaders). For
+    evaluation (`shuffle=False`) scenes are simply taken in order of agent count.
+
+    Under DDP each rank takes every world_size-th batch of the same permutation.
+    """
+
+    def __init__(self, counts, batch_size: int, shuffle: bool, seed: int = 0,
+                 pool_batches: int = 50, drop_last: bool = False, rank: int = 0, world_size: int = 1):
+        self.counts = torch.as_tensor(counts)
+        self.batch_size = int(batch_size)
+        self.shuffle = bool(shuffle)
+        self.seed = int(seed)
+        self.pool = int(pool_batches) * self.batch_size
+        self.drop_last = drop_last
+        self.rank, self.world_size = int(rank), int(world_size)
+        self.epoch = 0
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = int(epoch)
+
+    def _batches(self) -> list[list[int]]:
+        n = len(self.counts)
+        if self.shuffle:
+            g = torch.Generator().manual_seed(self.seed + self.epoch)
+            order = torch.randperm(n, generator=g)
+            pools = [order[i:i + self.pool] for i in range(0, n, self.pool)]
+            pools = [p[torch.argsort(self.counts[p], stable=True)] for p in pools]
+            batches = [b.tolist() for p in pools for b in p.split(self.batch_size)]
+            perm = torch.randperm(len(batches), generator=g).tolist()
+            batches = [batches[i] for i in perm]
+        else:
+            order = torch.argsort(self.counts, stable=True)
+            batches = [b.tolist() for b in order.split(self.batch_size)]
+        if self.drop_last:
+            batches = [b for b in batches if len(b) == self.batch_size]
+        return batches[self.rank::self.world_size]
+
+    def __iter__(self):
+        self.epoch_batches = self._batches()
+        # the epoch advances by itself so a run without set_epoch still reshuffles
+        self.epoch += 1
+        return iter(self.epoch_batches)
+
+    def __len__(self) -> int:
+        n = len(self.counts)
+        full = n // self.batch_size if self.drop_last else -(-n // self.batch_size)
+        return len(range(self.rank, full, self.world_size))
+
+
 class TrajectoryDataModule(L.LightningDataModule):
     """Serves train/val/test/predict splits of one `SceneSource` from its caches.
 
@@ -79,14 +134,39 @@ class TrajectoryDataModule(L.LightningDataModule):
             "predict": "test"} to predict on the test split.
         pin_memory: pin batches (useful with a GPU).
         verify: cache verification on prepare ("full" checksum or "size").
+        convention: the data set's metric convention ("argoverse" or "nuscenes").
+        ks: the K values metrics are reported for (e.g. [6], or [5, 10]).
+        num_modes: K the model predicts (at least max(ks)).
+        main_metric: the metric checkpoints and sweeps select on, e.g. "val/minFDE_6".
+        root: where a real data set lives on disk (`data.root=DIR`); the data configs hand it to
+            their source as `${..root}`, the module only keeps it for logs.
+        fold: the fold of a cross-validated data set (ETH/UCY's held-out scene, `data.fold=hotel`),
+            handed to the source the same way.
+        bucket_by_size: batch scenes of similar agent counts together (much less padding).
+        seed: seed of the training order.
     """
 
     def __init__(self, source: SceneSource, cache_dir: str | os.PathLike = "data/cache",
                  batch_size: int = 64, eval_batch_size: int | None = None, num_workers: int = 0,
                  preprocess_workers: int | None = None, augment_rotation: bool = False,
                  splits: dict | None = None, pin_memory: bool = False, verify: str = "full",
-                 persistent_workers: bool = True, progress: bool = True):
+                 persistent_workers: bool = True, progress: bool = True,
+                 convention: str = "argoverse", ks: tuple[int, ...] = (6,), num_modes: int | None = None,
+                 main_metric: str | None = None, root: str | os.PathLike | None = None,
+                 fold: str | None = None,
+                 bucket_by_size: bool = True, seed: int = 0):
         super().__init__()
+        self.bucket_by_size = bool(bucket_by_size)
+        self.seed = int(seed)
+        self.root = None if root is None else str(root)
+        self.fold = fold
+        self.convention = str(convention)
+        self.ks = [int(k) for k in ks]
+        self.num_modes = int(num_modes if num_modes is not None else max(self.ks))
+        if self.num_modes < max(self.ks):
+            raise ValueError(f"num_modes={self.num_modes} is smaller than the largest reported K "
+                             f"{max(self.ks)}; raise data.num_modes or lower data.ks")
+        self.main_metric = main_metric or f"val/minFDE_{max(self.ks)}"
         self.source = source
         self.cache_root = Path(cache_dir)
         self.batch_size = int(batch_size)
@@ -145,16 +225,25 @@ class TrajectoryDataModule(L.LightningDataModule):
             self.setup(None if role == "train" else {"val": "validate"}.get(role, role))
         train = role == "train"
         collate = RandomRotation() if (train and self.augment_rotation) else collate_scenes
-        return DataLoader(
-            self.datasets[role],
-            batch_size=self.batch_size if train else self.eval_batch_size,
-            shuffle=shuffle,
-            num_workers=self.num_workers,
-            collate_fn=collate,
-            pin_memory=self.pin_memory,
-            drop_last=False,
-            persistent_workers=self.persistent_workers and self.num_workers > 0,
-        )
+        ds = self.datasets[role]
+        batch_size = self.batch_size if train else self.eval_batch_size
+        common = dict(num_workers=self.num_workers, collate_fn=collate, pin_memory=self.pin_memory,
+                      persistent_workers=self.persistent_workers and self.num_workers > 0)
+        if self.bucket_by_size:
+            rank, world = 0, 1
+            if self.trainer is not None and train:
+                rank, world = self.trainer.global_rank, self.trainer.world_size
+            sampler = SizeBucketBatchSampler(ds.counts, batch_size, shuffle=shuffle, seed=self.seed,
+                                             rank=rank, world_size=world)
+            if self.trainer is not None and train:
+                sampler.set_epoch(self.trainer.current_epoch)
+            return DataLoader(ds, batch_sampler=sampler, **common)
+        if train and self.trainer is not None and self.trainer.world_size > 1:
+            sampler = torch.utils.data.DistributedSampler(
+                ds, num_replicas=self.trainer.world_size, rank=self.trainer.global_rank,
+                shuffle=shuffle, seed=self.seed)
+            return DataLoader(ds, batch_size=batch_size, sampler=sampler, **common)
+        return DataLoader(ds, batch_size=batch_size, shuffle=shuffle, drop_last=False, **common)
 
     def train_dataloader(self) -> DataLoader:
         return self._loader("train", shuffle=True)

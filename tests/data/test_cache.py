@@ -89,6 +89,11 @@ def test_interrupted_build_leaves_nothing_loadable_and_rerun_reuses_shards(tmp_p
     assert not final.exists()
     with pytest.raises(CacheError):
         open_cache(bad, "train", tmp_path)
+    # damage one finished shard: the rerun must notice and redo it
+    work = tmp_path / (".build-" + final.name)
+    shards = sorted(work.glob("shard-*.npz"))
+    if shards:
+        shards[0].write_bytes(shards[0].read_bytes()[:200])
     # the same config without the failure finishes, reusing what was done, with identical bytes
     good = SyntheticSource(**kw)
     with caplog.at_level(logging.INFO, logger="mfp.data.cache"):

@@ -45,7 +45,8 @@ def test_batches_match_the_contract(tmp_path, small_source):
     batch = next(iter(dm.train_dataloader()))
     assert isinstance(batch, SceneBatch)
     b, a = batch.agent_mask.shape
-    assert b == 32 and batch.hist.shape == (b, a, 20, 4) and batch.fut.shape == (b, a, 30, 2)
+    assert b <= 32 and batch.hist.shape == (b, a, 20, 4) and batch.fut.shape == (b, a, 30, 2)
+    assert sum(len(x) for x in dm.train_dataloader()) == 300
     assert batch.hist.dtype == torch.float32 and batch.hist_mask.dtype == torch.bool
     assert batch.agent_type.dtype == torch.long and batch.origin.dtype == torch.float64
     assert batch.agent_mask[:, 0].all() and batch.hist_mask[:, 0, -1].all()
@@ -130,10 +131,11 @@ def test_rotation_augmentation_keeps_the_global_scene(tmp_path, small_source):
     assert (g0 - g1).abs().max() < 1e-3
     # the training loader really augments, evaluation loaders never do
     train = next(iter(dm.train_dataloader()))
-    assert not torch.allclose(train.hist[:, 0, 0, 1], torch.zeros(8), atol=0.5)
-    val = next(iter(dm.val_dataloader()))
-    ref = dm.datasets["val"].__getitems__(list(range(len(val))))
-    assert torch.equal(val.hist, ref.hist)
+    assert not torch.allclose(train.hist[:, 0, 0, 1], torch.zeros(train.batch_size), atol=0.5)
+    loader = dm.val_dataloader()
+    idx = next(iter(loader.batch_sampler))
+    ref = dm.datasets["val"].__getitems__(idx)
+    assert torch.equal(next(iter(loader)).hist, ref.hist)
 
 
 def test_setup_without_prepare_builds_on_demand_single_process(tmp_path, small_source):
@@ -150,3 +152,27 @@ def test_dataloader_workers_yield_the_same_batches(tmp_path, small_source, worke
     a = [b.hist for b in dm0.val_dataloader()]
     b = [b.hist for b in dmw.val_dataloader()]
     assert all(torch.equal(x, y) for x, y in zip(a, b)) and len(a) == len(b)
+
+
+def test_size_buckets_cover_every_scene_once_with_less_padding(tmp_path, small_source):
+    from mfp.data.datamodule import SizeBucketBatchSampler
+
+    dm = TrajectoryDataModule(small_source, cache_dir=tmp_path, batch_size=16, progress=False)
+    dm.setup("fit")
+    counts = torch.as_tensor(dm.datasets["train"].counts)
+    sampler = SizeBucketBatchSampler(counts, 16, shuffle=True, seed=3)
+    epoch1, epoch2 = list(sampler), list(sampler)
+    for batches in (epoch1, epoch2):
+        flat = sorted(i for b in batches for i in b)
+        assert flat == list(range(len(counts)))
+    assert epoch1 != epoch2  # reshuffled every epoch
+    padded = sum(len(b) * int(counts[b].max()) for b in epoch1)
+    g = torch.Generator().manual_seed(0)
+    random_batches = torch.randperm(len(counts), generator=g).split(16)
+    padded_random = sum(len(b) * int(counts[b].max()) for b in random_batches)
+    assert padded < 0.75 * padded_random
+    # two DDP ranks see disjoint batches that together cover the epoch
+    r0 = list(SizeBucketBatchSampler(counts, 16, True, seed=3, rank=0, world_size=2))
+    r1 = list(SizeBucketBatchSampler(counts, 16, True, seed=3, rank=1, world_size=2))
+    assert sorted(i for b in r0 + r1 for i in b) == list(range(len(counts)))
+    assert len(SizeBucketBatchSampler(counts, 16, True, rank=1, world_size=2)) == len(r1)

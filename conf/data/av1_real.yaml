@@ -1,0 +1,33 @@
+# The small real Argoverse 1 benchmark ("av1-real"): the 3,000 real sequences of
+# shared/data/argoverse1_dev/ with its train/val split (ids shipped in
+# mfp/data/sources/splits/av1_real.json; the CSVs stay outside the repository).
+# `data.root` may be the archive itself (argoverse1_dev.tar.xz, unpacked once into the cache
+# directory) or the folder it was unpacked to:
+#   python -m mfp.run data=av1_real data.root=../shared/data/argoverse1_dev/argoverse1_dev.tar.xz
+# There is no test split here (the held-out one is kept elsewhere): test/predict use val.
+_target_: mfp.data.datamodule.TrajectoryDataModule
+root: null
+source:
+  _target_: mfp.data.sources.argoverse.ArgoverseSource
+  root: ${..root}
+  split_file: av1_real       # mfp/data/sources/splits/av1_real.json: {train: [2600 ids], val: [400 ids]}
+  unlabeled_splits: []
+  radius: 50.0
+  max_neighbors: 64
+  min_target_hist: 20
+  files_per_unit: 64
+  on_error: raise
+  skip_report_dir: ${paths.cache_dir}/skipped
+  extract_dir: ${paths.cache_dir}/extracted
+cache_dir: ${paths.cache_dir}
+batch_size: 64
+eval_batch_size: 128
+num_workers: 0
+preprocess_workers: 4
+augment_rotation: false
+verify: full
+splits: {train: train, val: val, test: val, predict: val}
+convention: argoverse
+ks: [6]
+num_modes: 6
+main_metric: val/minFDE_6

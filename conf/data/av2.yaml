@@ -1,0 +1,27 @@
+# Argoverse 2 motion forecasting (mfp/data/sources/av2.py): scenario parquet files,
+# root/{train,val,test}/<scenario_id>/scenario_<scenario_id>.parquet; 10 Hz, 50 observed + 60
+# future, the focal track is the target. `python -m mfp.run data=av2 data.root=/data/av2`
+_target_: mfp.data.datamodule.TrajectoryDataModule
+root: null
+source:
+  _target_: mfp.data.sources.av2.Av2Source
+  root: ${..root}
+  splits: {train: train, val: val, test: test}
+  unlabeled_splits: [test]
+  radius: 50.0
+  max_neighbors: 64
+  files_per_unit: 64
+  on_error: raise
+  skip_report_dir: ${paths.cache_dir}/skipped
+cache_dir: ${paths.cache_dir}
+batch_size: 64
+eval_batch_size: 128
+num_workers: 0
+preprocess_workers: 4
+augment_rotation: false
+verify: full
+splits: {train: train, val: val, test: test, predict: test}
+convention: argoverse
+ks: [6]
+num_modes: 6
+main_metric: val/minFDE_6

@@ -1,0 +1,31 @@
+# ETH/UCY pedestrians (mfp/data/sources/ethucy.py): the Social-GAN leave-one-out folds,
+# root/<fold>/{train,val,test}/*.txt; 2.5 Hz, 8 observed + 12 future, every pedestrian present
+# over the whole 20-frame window is a target scene.
+# `python -m mfp.run data=ethucy data.root=../shared/data/eth_ucy_sgan_splits data.fold=hotel`
+_target_: mfp.data.datamodule.TrajectoryDataModule
+root: null
+fold: eth                    # eth | hotel | univ | zara1 | zara2: the held-out test scene
+source:
+  _target_: mfp.data.sources.ethucy.EthUcySource
+  root: ${..root}
+  fold: ${..fold}
+  min_ped: 1                 # Social-GAN: a window needs more than this many full-window pedestrians
+  radius: null
+  max_neighbors: 64
+  windows_per_unit: 256
+  on_error: raise
+  skip_report_dir: ${paths.cache_dir}/skipped
+cache_dir: ${paths.cache_dir}
+batch_size: 64
+eval_batch_size: 128
+num_workers: 0
+preprocess_workers: 4
+augment_rotation: false
+verify: full
+splits: {train: train, val: val, test: test, predict: test}
+# best-of-20 ADE/FDE as the literature reports them: independent minima over the 20 samples
+# (Social-GAN's evaluate), which is the nuscenes convention's minADE/minFDE
+convention: nuscenes
+ks: [20]
+num_modes: 20
+main_metric: val/minADE_20

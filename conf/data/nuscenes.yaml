@@ -1,0 +1,31 @@
+# nuScenes prediction (mfp/data/sources/nuscenes.py): the v1.0 JSON tables and the challenge
+# split maps/prediction/prediction_scenes.json; 2 Hz, 4 past + current, 12 future.
+# `python -m mfp.run data=nuscenes data.root=/data/nuscenes`
+# (mini set: data.source.version=v1.0-mini data.source.splits='{train: mini_train, val: mini_val, test: mini_val}')
+_target_: mfp.data.datamodule.TrajectoryDataModule
+root: null
+source:
+  _target_: mfp.data.sources.nuscenes.NuScenesSource
+  root: ${..root}
+  version: v1.0-trainval
+  splits: {train: train, val: train_val, test: val}   # data-module split -> challenge split
+  neighbor_categories: [vehicle., human.]             # annotations that count as agents
+  radius: null
+  max_neighbors: 64
+  heading: annotation        # annotation: the target box's yaw; motion: from positions
+  tokens_per_unit: 256
+  on_error: raise
+  skip_report_dir: ${paths.cache_dir}/skipped
+cache_dir: ${paths.cache_dir}
+batch_size: 64
+eval_batch_size: 128
+num_workers: 0
+preprocess_workers: 4
+augment_rotation: false
+verify: full
+splits: {train: train, val: val, test: test, predict: test}
+# nuScenes metric convention: K = 5 and 10, independent minima, miss when max error >= 2 m
+convention: nuscenes
+ks: [5, 10]
+num_modes: 10
+main_metric: val/minADE_10

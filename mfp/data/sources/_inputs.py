@@ -1,0 +1,237 @@
+"""What the file-based readers share: input errors, the raise/skip policy, work-unit chunks,
+neighbour selection and archive unpacking.
+
+Bad input policy (`data.source.on_error`):
+- `raise` (the default): the first malformed file stops preprocessing with an `InputError` that
+  names the file, the row (1-based line number, where there is one), the field and the fix.
+- `skip`: the file is left out; each skip is logged as a warning with the same message, counted,
+  and written to a JSON report (one file per work unit, so parallel workers never share a file)
+  under `skip_report_dir`; `skip_report(split)` gathers them and logs a summary.
+Nothing is ever dropped silently: a reader either raises or records the skip.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import hashlib
+import json
+import logging
+import os
+import shutil
+import tarfile
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+ON_ERROR = ("raise", "skip")
+
+
+class InputError(ValueError):
+    """A malformed or missing input: the message names the file, row, field and the fix."""
+
+    def __init__(self, path: str | os.PathLike, problem: str, fix: str, row: int | None = None,
+                 field: str | None = None):
+        self.path, self.problem, self.fix, self.row, self.field = str(path), problem, fix, row, field
+        where = str(path) + (f", line {row}" if row is not None else "")
+        what = f"field '{field}' " if field else ""
+        super().__init__(f"{where}: {what}{problem}. {fix}")
+
+    @property
+    def reason(self) -> str:
+        """The message without the path (for skip reports, which store the file separately)."""
+        row = f"line {self.row}: " if self.row is not None else ""
+        what = f"field '{self.field}' " if self.field else ""
+        return f"{row}{what}{self.problem}"
+
+
+def check_on_error(value: str) -> str:
+    if value not in ON_ERROR:
+        raise ValueError(f"data.source.on_error={value!r} is not one of {ON_ERROR}: 'raise' stops at "
+                         "the first malformed file, 'skip' leaves it out and reports it")
+    return value
+
+
+def chunks(items: Sequence, size: int) -> list[tuple]:
+    """Consecutive tuples of at most `size` items (the work units of file-based readers)."""
+    if size < 1:
+        raise ValueError(f"files_per_unit must be >= 1, got {size}")
+    return [tuple(items[i:i + size]) for i in range(0, len(items), size)]
+
+
+def report_key(fingerprint: dict) -> str:
+    """Short hash of a split's fingerprint: skip reports of different builds never mix."""
+    payload = json.dumps(fingerprint, sort_keys=True, default=str)
+    return hashlib.sha256(payload.encode()).hexdigest()[:16]
+
+
+def _report_folder(report_dir, source: str, split: str, key: str) -> Path:
+    return Path(report_dir) / f"{source}-{split}-{key}"
+
+
+class SkipRecorder:
+    """Runs per-file readers under the on_error policy and records what `skip` left out."""
+
+    def __init__(self, on_error: str, report_dir: str | os.PathLike | None, source: str, split: str,
+                 key: str):
+        self.on_error = check_on_error(on_error)
+        self.folder = None if report_dir is None else _report_folder(report_dir, source, split, key)
+        self.skipped: list[dict] = []
+
+    def run(self, path, fn: Callable[[], list]) -> list:
+        """fn() for one input; under `skip` an `InputError` becomes a recorded skip."""
+        try:
+            return fn()
+        except InputError as err:
+            if self.on_error == "raise":
+                raise
+            log.warning("skipping %s (data.source.on_error=skip): %s", path, err)
+            self.skipped.append({"file": str(path), "reason": err.reason})
+            return []
+
+    def flush(self, unit_key: str) -> None:
+        """Write this unit's skips to the report folder (atomic, one file per unit); a unit
+        without skips removes the file a previous build of it may have left."""
+        if self.folder is None:
+            return
+        target = self.folder / (hashlib.sha1(unit_key.encode()).hexdigest()[:16] + ".json")
+        if not self.skipped:
+            target.unlink(missing_ok=True)
+            return
+        self.folder.mkdir(parents=True, exist_ok=True)
+        tmp = target.with_name(f".{target.name}.tmp-{os.getpid()}")
+        tmp.write_text(json.dumps(self.skipped, indent=1))
+        os.replace(tmp, target)
+
+
+def skip_report(report_dir: str | os.PathLike | None, source: str, split: str,
+                key: str) -> list[dict]:
+    """Every recorded skip of one build of (source, split), sorted by file; logs a summary."""
+    if report_dir is None:
+        return []
+    folder = _report_folder(report_dir, source, split, key)
+    out: list[dict] = []
+    for p in sorted(folder.glob("*.json")) if folder.exists() else []:
+        out.extend(json.loads(p.read_text()))
+    out.sort(key=lambda r: r["file"])
+    if out:
+        log.warning("%s/%s: %d malformed input files were skipped (first: %s: %s); the full list "
+                    "is in %s", source, split, len(out), out[0]["file"], out[0]["reason"], folder)
+    return out
+
+
+def select_neighbours(cur_xy: np.ndarray, cur_valid: np.ndarray, target: int,
+                      radius: float | None, max_neighbors: int | None) -> np.ndarray:
+    """Indices of the neighbours kept: observed now, within `radius` of the target, nearest first.
+
+    Args:
+        cur_xy: [N, 2] positions of every track at the current step (global frame).
+        cur_valid: [N] observed at the current step.
+        target: index of the target track (never returned).
+    """
+    d = np.hypot(*(cur_xy - cur_xy[target]).T)
+    keep = cur_valid.copy()
+    keep[target] = False
+    if radius is not None:
+        keep &= d <= radius
+    idx = np.flatnonzero(keep)
+    idx = idx[np.argsort(d[idx], kind="stable")]
+    return idx if max_neighbors is None else idx[:max_neighbors]
+
+
+# ----------------------------------------------------------------------------- archives
+ARCHIVE_SUFFIXES = (".tar.xz", ".txz", ".tar.gz", ".tgz", ".tar.bz2", ".tar")
+
+
+def is_archive(path: str | os.PathLike) -> bool:
+    return Path(path).is_file() and str(path).endswith(ARCHIVE_SUFFIXES)
+
+
+@contextlib.contextmanager
+def _lock(path: Path):
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "a+") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
+
+
+def unpack_once(archive: str | os.PathLike, into: str | os.PathLike, key_param: str) -> Path:
+    """Unpack a tar archive once into `into`/<name>-<size>-<mtime>/ and return that folder.
+
+    The folder is keyed by the archive's size and mtime (a replaced archive unpacks anew), made
+    in a temporary folder and renamed into place, and guarded by a lock, so concurrent processes
+    unpack it once and a killed unpack leaves nothing that looks finished.
+    """
+    archive = Path(archive)
+    if into is None:
+        raise ValueError(f"{archive} is an archive, but {key_param} is not set: set it to a folder "
+                         "where the archive can be unpacked once (e.g. ${{paths.cache_dir}}/extracted)")
+    st = archive.stat()
+    stem = archive.name
+    for suffix in ARCHIVE_SUFFIXES:
+        if stem.endswith(suffix):
+            stem = stem[: -len(suffix)]
+            break
+    final = Path(into) / f"{stem}-{st.st_size}-{st.st_mtime_ns}"
+    with _lock(final.with_name(final.name + ".lock")):
+        if (final / ".complete").exists():
+            return final
+        tmp = final.with_name(final.name + f".tmp-{os.getpid()}")
+        shutil.rmtree(tmp, ignore_errors=True)
+        tmp.mkdir(parents=True)
+        log.info("unpacking %s into %s (once)", archive, final)
+        try:
+            with tarfile.open(archive) as tar:
+                tar.extractall(tmp, filter="data")
+        except (tarfile.TarError, OSError, EOFError) as err:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise InputError(archive, f"cannot be unpacked ({err})",
+                             "Check the download (its size and checksum) or unpack it yourself and "
+                             "point data.root at the folder.") from err
+        (tmp / ".complete").touch()
+        shutil.rmtree(final, ignore_errors=True)
+        os.replace(tmp, final)
+    return final
+
+
+def find_csv_folder(root: Path, pattern: str = "*.csv") -> Path | None:
+    """The folder holding the data files of a flat layout: root, root/data or root/*/data."""
+    for cand in [root, root / "data", *sorted(root.glob("*/data"))]:
+        if cand.is_dir() and any(cand.glob(pattern)):
+            return cand
+    return None
+
+
+class SkipReporting:
+    """Mixin for sources with `on_error`, `skip_report_dir`, `name` and `fingerprint(split)`.
+
+    `work_units` calls `_start_report(split)` in the parent; the key it stores travels to the
+    workers with the pickled source, so every worker writes into the same build's folder.
+    """
+
+    on_error: str
+    skip_report_dir: str | None
+    name: str
+
+    def _start_report(self, split: str) -> None:
+        keys = self.__dict__.setdefault("_report_keys", {})
+        keys[split] = report_key(self.fingerprint(split))  # type: ignore[attr-defined]
+
+    def _recorder(self, split: str) -> SkipRecorder:
+        key = self.__dict__.get("_report_keys", {}).get(split)
+        if key is None:  # load_unit called directly, without work_units
+            self._start_report(split)
+            key = self.__dict__["_report_keys"][split]
+        return SkipRecorder(self.on_error, self.skip_report_dir, self.name, split, key)
+
+    def skip_report(self, split: str) -> list[dict]:
+        """The inputs `on_error=skip` left out of `split` (this configuration's build), with
+        reasons; also logs a one-line summary."""
+        return skip_report(self.skip_report_dir, self.name, split,
+                           report_key(self.fingerprint(split)))  # type: ignore[attr-defined]

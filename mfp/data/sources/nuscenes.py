@@ -1,0 +1,278 @@
+"""nuScenes prediction: the v1.0 JSON tables and the challenge split -> one scene per token.
+
+Reads `root/<version>/{sample,sample_annotation,instance,category,scene,log}.json` and
+`root/maps/prediction/prediction_scenes.json` (`{split: ["<instance>_<sample>", ...]}` for
+train, train_val, val, mini_train, mini_val) directly with `json`: no nuscenes-devkit (it pins
+numpy < 2). 2 Hz, 4 past + current, 12 future; the target is the token's instance, its
+neighbours the other annotated agents of the token's sample.
+
+Choices the issue left open and how we resolved them:
+- Time grid: the scene's chain of samples (`prev`/`next`) around the token's sample; an agent
+  is observed at a step when it has an annotation in that sample. The devkit's PredictHelper
+  walks the instance's own annotation chain within 2 s (6 s) plus a 0.15 s buffer; on regular
+  2 Hz data both give the same positions in the same order, and a missing annotation here is a
+  masked step rather than a shift of the later ones.
+- Splits: the data module's train/val/test are mapped onto the challenge's names by `splits`,
+  by default train -> train, val -> train_val, test -> val (the challenge's held-out test set
+  is not in prediction_scenes.json; published numbers are on val). Use mini_train / mini_val
+  with v1.0-mini.
+- Neighbours: annotations of the current sample whose category starts with one of
+  `neighbor_categories` (vehicles and humans by default: cones and barriers are not agents),
+  nearest first, within `radius`, at most `max_neighbors`. Types: vehicle.bicycle and
+  vehicle.motorcycle -> cyclist, other vehicle.* -> vehicle, human.* -> pedestrian, else other.
+  The ego vehicle is not an annotation and is not added (its pose table is not read).
+- Heading: nuScenes boxes carry a yaw, so by default (`heading: annotation`) the frame's +x
+  axis is the target's box yaw at the current sample (as the devkit's agent frame); `motion`
+  estimates it from positions like the map-free sources do.
+- Tables are loaded once per worker process and indexed by token (module-level cache keyed by
+  the files' sizes and mtimes); they are never pickled with the source.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from pathlib import Path
+
+import numpy as np
+
+from mfp.data.batch import AGENT_TYPES, Scene
+from mfp.data.sources._inputs import InputError, SkipReporting, check_on_error, chunks
+from mfp.data.sources.base import SceneSource, Timing, file_list_fingerprint
+from mfp.data.tracks import scenes_from_tracks
+
+TABLES = ("sample", "sample_annotation", "instance", "category", "scene", "log")
+SPLIT_FILE = Path("maps") / "prediction" / "prediction_scenes.json"
+CHALLENGE_SPLITS = ("train", "train_val", "val", "mini_train", "mini_val")
+_T = {name: i for i, name in enumerate(AGENT_TYPES)}
+READER_VERSION = 1
+
+
+def agent_type(category: str) -> int:
+    if category.startswith(("vehicle.bicycle", "vehicle.motorcycle")):
+        return _T["cyclist"]
+    if category.startswith("vehicle."):
+        return _T["vehicle"]
+    if category.startswith("human."):
+        return _T["pedestrian"]
+    return _T["other"]
+
+
+def quaternion_yaw(q) -> float:
+    """Yaw (rotation about z) of a nuScenes quaternion [w, x, y, z]."""
+    w, x, y, z = (float(v) for v in q)
+    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+
+
+class NuScenesTables:
+    """The tables a prediction reader needs, indexed by token."""
+
+    def __init__(self, table_dir: Path):
+        self.dir = table_dir
+        raw = {name: self._load(name) for name in TABLES}
+        try:
+            self.sample = {r["token"]: r for r in raw["sample"]}
+            self.category = {r["token"]: r["name"] for r in raw["category"]}
+            self.instance_category = {r["token"]: self.category[r["category_token"]]
+                                      for r in raw["instance"]}
+            self.ann: dict[tuple[str, str], dict] = {}
+            self.by_sample: dict[str, list[dict]] = {}
+            for r in raw["sample_annotation"]:
+                self.ann[(r["instance_token"], r["sample_token"])] = r
+                self.by_sample.setdefault(r["sample_token"], []).append(r)
+        except KeyError as err:
+            raise InputError(table_dir, f"a record lacks the key {err} (or refers to a token that "
+                             "is not in its table)", "The tables must follow the nuScenes v1.0 "
+                             "schema; re-extract the data set", field=str(err)) from err
+
+    def _load(self, name: str) -> list[dict]:
+        path = self.dir / f"{name}.json"
+        try:
+            with open(path) as f:
+                table = json.load(f)
+        except FileNotFoundError as err:
+            raise InputError(path, "is missing", f"data.root must hold <version>/{{{','.join(TABLES)}"
+                             "}.json and maps/prediction/prediction_scenes.json; check data.root "
+                             "and data.source.version") from err
+        except ValueError as err:
+            raise InputError(path, f"is not valid JSON ({err})", "Re-extract the table") from err
+        if not isinstance(table, list):
+            raise InputError(path, f"holds a {type(table).__name__}, expected a list of records",
+                             "Re-extract the table")
+        return table
+
+
+_TABLE_CACHE: dict[tuple, NuScenesTables] = {}
+
+
+def load_tables(table_dir: Path) -> NuScenesTables:
+    """The tables of `table_dir`, parsed once per process (keyed by the files' sizes, mtimes)."""
+    key = (str(table_dir),) + tuple(
+        (p.stat().st_size, p.stat().st_mtime_ns) if p.exists() else None
+        for p in (table_dir / f"{n}.json" for n in TABLES))
+    if key not in _TABLE_CACHE:
+        _TABLE_CACHE.clear()  # one database per process at a time: they are large
+        _TABLE_CACHE[key] = NuScenesTables(table_dir)
+    return _TABLE_CACHE[key]
+
+
+def token_scene(db: NuScenesTables, token: str, timing: Timing, neighbor_categories: tuple,
+                radius: float | None, max_neighbors: int | None, heading: str,
+                where: str) -> Scene:
+    """The scene of one challenge token `<instance>_<sample>` (see the module docstring)."""
+    fix = ("The token must name an instance annotated in that sample of data.source.version's "
+           "tables; is prediction_scenes.json from the same release? Or set "
+           "data.source.on_error=skip")
+    instance, _, sample = token.partition("_")
+    if not instance or not sample:
+        raise InputError(where, f"token {token!r} is not '<instance>_<sample>'", fix, field="token")
+    if sample not in db.sample or (instance, sample) not in db.ann:
+        raise InputError(where, f"token {token!r} has no annotation in sample_annotation.json", fix,
+                         field="token")
+    t_h, t_f = timing.t_hist, timing.t_fut
+    grid: list[str | None] = [None] * (t_h + t_f)
+    grid[t_h - 1] = sample
+    for k in range(t_h - 2, -1, -1):
+        prev = db.sample[grid[k + 1]]["prev"] if grid[k + 1] else ""
+        grid[k] = prev or None
+    for k in range(t_h, t_h + t_f):
+        nxt = db.sample[grid[k - 1]]["next"] if grid[k - 1] else ""
+        grid[k] = nxt or None
+    current = db.ann[(instance, sample)]
+    others = [r for r in db.by_sample[sample] if r["instance_token"] != instance
+              and db.instance_category.get(r["instance_token"], "").startswith(neighbor_categories)]
+    cur_xy = np.array([r["translation"][:2] for r in [current] + others], np.float64)
+    d = np.hypot(*(cur_xy[1:] - cur_xy[0]).T) if others else np.zeros(0)
+    order = np.argsort(d, kind="stable")
+    if radius is not None:
+        order = order[d[order] <= radius]
+    if max_neighbors is not None:
+        order = order[:max_neighbors]
+    agents = [instance] + [others[i]["instance_token"] for i in order]
+    xy = np.zeros((len(agents), t_h + t_f, 2))
+    valid = np.zeros((len(agents), t_h + t_f), bool)
+    for a, inst in enumerate(agents):
+        for k, s in enumerate(grid):
+            r = db.ann.get((inst, s)) if s else None
+            if r is not None:
+                xy[a, k] = r["translation"][:2]
+                valid[a, k] = True
+    if not valid[0, -1]:
+        raise InputError(where, f"token {token!r}: the target has no annotation {t_f} samples "
+                         "ahead (challenge tokens always have a 6 s future)", fix, field="token")
+    types = np.array([agent_type(db.instance_category.get(i, "")) for i in agents])
+    yaw = quaternion_yaw(current["rotation"])
+    return scenes_from_tracks(
+        xy[None], valid[None], np.array([len(agents)]), types[None], t_hist=t_h, dt=timing.dt,
+        scene_ids=[token], heading_min_dist=math.inf if heading == "annotation" else 0.5,
+        heading_fallback=yaw,
+    )[0]
+
+
+class NuScenesSource(SkipReporting, SceneSource):
+    """nuScenes prediction challenge scenes.
+
+    Args:
+        root: the nuScenes folder (holding `<version>/` and `maps/prediction/`).
+        version: the table folder, v1.0-trainval or v1.0-mini.
+        splits: data-module split -> challenge split name in prediction_scenes.json.
+        neighbor_categories: category prefixes that count as agents.
+        radius, max_neighbors: neighbour selection at the current sample (None: no limit).
+        heading: "annotation" (box yaw) or "motion" (from positions).
+        tokens_per_unit: challenge tokens per work unit.
+        on_error, skip_report_dir: as for `ArgoverseSource` (a bad token is skipped and counted).
+    """
+
+    name = "nuscenes"
+    timing = Timing(dt=0.5, t_hist=5, t_fut=12)
+
+    def __init__(self, root: str | os.PathLike | None = None, version: str = "v1.0-trainval",
+                 splits: dict | None = None, neighbor_categories=("vehicle.", "human."),
+                 radius: float | None = None, max_neighbors: int | None = 64,
+                 heading: str = "annotation", tokens_per_unit: int = 256, on_error: str = "raise",
+                 skip_report_dir: str | None = None):
+        if heading not in ("annotation", "motion"):
+            raise ValueError(f"data.source.heading={heading!r}: use 'annotation' or 'motion'")
+        self.root = None if root is None else str(root)
+        self.version = version
+        self.split_names = dict(splits or {"train": "train", "val": "train_val", "test": "val"})
+        for split, name in self.split_names.items():
+            if name not in CHALLENGE_SPLITS:
+                raise ValueError(f"data.source.splits.{split}={name!r} is not a challenge split "
+                                 f"({', '.join(CHALLENGE_SPLITS)})")
+        self.neighbor_categories = tuple(neighbor_categories)
+        self.radius = None if radius is None else float(radius)
+        self.max_neighbors = None if max_neighbors is None else int(max_neighbors)
+        self.heading = heading
+        self.tokens_per_unit = int(tokens_per_unit)
+        self.on_error = check_on_error(on_error)
+        self.skip_report_dir = skip_report_dir
+
+    @property
+    def configs(self) -> dict[str, str]:
+        return dict(self.split_names)
+
+    def _paths(self) -> tuple[Path, Path]:
+        layout = (f"root/{self.version}/{{{','.join(TABLES)}}}.json and "
+                  "root/maps/prediction/prediction_scenes.json")
+        if self.root is None:
+            raise FileNotFoundError(f"data.root is not set: point it at the nuScenes folder ({layout})")
+        root = Path(self.root).expanduser()
+        tables, split_file = root / self.version, root / SPLIT_FILE
+        if not tables.is_dir():
+            raise FileNotFoundError(f"{tables} does not exist: data.root={self.root} should hold "
+                                    f"{layout} (set data.source.version=v1.0-mini for the mini set)")
+        missing = [n for n in TABLES if not (tables / f"{n}.json").is_file()]
+        if missing:
+            raise FileNotFoundError(f"{tables} lacks {', '.join(m + '.json' for m in missing)}: "
+                                    f"data.root={self.root} should hold {layout}")
+        if not split_file.is_file():
+            raise FileNotFoundError(f"{split_file} does not exist: the prediction challenge split "
+                                    "ships in the nuScenes map expansion / prediction download; "
+                                    f"data.root should hold {layout}")
+        return tables, split_file
+
+    def tokens(self, split: str) -> list[str]:
+        if split not in self.split_names:
+            raise KeyError(f"nuScenes split {split!r} is not configured; data.source.splits has "
+                           f"{sorted(self.split_names)}")
+        _, split_file = self._paths()
+        try:
+            table = json.loads(split_file.read_text())
+        except ValueError as err:
+            raise InputError(split_file, f"is not valid JSON ({err})", "Re-download it") from err
+        name = self.split_names[split]
+        if name not in table:
+            raise InputError(split_file, f"has no split {name!r} (it has {sorted(table)})",
+                             f"Set data.source.splits.{split} to one of those", field=name)
+        return [str(t) for t in table[name]]
+
+    def work_units(self, split: str) -> list[tuple[str, ...]]:
+        self._start_report(split)
+        return chunks(self.tokens(split), self.tokens_per_unit)
+
+    def load_unit(self, split: str, unit) -> list[Scene]:
+        tables, split_file = self._paths()
+        db = load_tables(tables)
+        rec = self._recorder(split)
+        where = f"{split_file} ({self.split_names[split]})"
+        scenes: list[Scene] = []
+        for token in unit:
+            scenes.extend(rec.run(f"{where} token {token}", lambda t=token: [token_scene(
+                db, t, self.timing, self.neighbor_categories, self.radius, self.max_neighbors,
+                self.heading, where)]))
+        rec.flush(unit[0])
+        return scenes
+
+    def fingerprint(self, split: str) -> dict:
+        tables, split_file = self._paths()
+        return {
+            "source": self.name, "reader_version": READER_VERSION, "split": split,
+            "challenge_split": self.split_names.get(split), "version": self.version,
+            "neighbor_categories": list(self.neighbor_categories), "radius": self.radius,
+            "max_neighbors": self.max_neighbors, "heading": self.heading,
+            "tokens_per_unit": self.tokens_per_unit, "on_error": self.on_error,
+            "timing": [self.timing.dt, self.timing.t_hist, self.timing.t_fut],
+            "files": file_list_fingerprint([tables / f"{n}.json" for n in TABLES] + [split_file]),
+        }

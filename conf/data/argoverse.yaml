@@ -29,3 +29,4 @@ convention: argoverse
 ks: [6]
 num_modes: 6
 main_metric: val/minFDE_6
+seed: ${seed}                # training order (size-bucketed batches)

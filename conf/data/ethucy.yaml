@@ -29,3 +29,4 @@ convention: nuscenes
 ks: [20]
 num_modes: 20
 main_metric: val/minADE_20
+seed: ${seed}                # training order (size-bucketed batches)

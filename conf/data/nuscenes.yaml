@@ -29,3 +29,4 @@ convention: nuscenes
 ks: [5, 10]
 num_modes: 10
 main_metric: val/minADE_10
+seed: ${seed}                # training order (size-bucketed batches)

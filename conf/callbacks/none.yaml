@@ -1,0 +1,2 @@
+# No callbacks (quick experiments, tests); checkpoints are then not written.
+{}

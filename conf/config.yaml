@@ -1,0 +1,28 @@
+# The composed config of every mfp run: `python -m mfp.run [group=option ...] [key=value ...]`.
+# Each group's options live in the folder of the same name; experiments (one per table row of
+# the paper) are overlays in conf/experiment/, selected with `+experiment=NAME`.
+defaults:
+  - schema            # typed schema of the top level (mfp/config.py): typos fail at start
+  - data: synthetic
+  - model: mfp
+  - trainer: default
+  - logger: many
+  - callbacks: default
+  - paths: default
+  - hydra: default
+  - optional bench: default   # latency protocol for task=bench (conf/bench/)
+  - _self_
+  - hparams_search: null
+  - optional local: default   # machine-specific overrides, not committed (conf/local/default.yaml)
+
+task: train            # train | eval | predict | bench | export
+run_name: mfp          # names the run directory and the dashboard run
+seed: 42
+ckpt_path: null        # eval/predict: a checkpoint; train: `last` or a path resumes
+optimized_metric: ${data.main_metric}   # what a sweeper minimises
+tags: [default]
+print_config: true
+export:                # task=export (mfp/export.py): formats and the parity tolerance vs eager
+  formats: [onnx, torchscript, export]
+  atol: 1.0e-4
+  opset: 18

@@ -1,0 +1,5 @@
+# CSV (always readable), TensorBoard and wandb (offline) together.
+defaults:
+  - csv
+  - tensorboard
+  - wandb

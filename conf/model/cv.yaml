@@ -1,0 +1,11 @@
+# Constant-velocity baseline: no parameters, so train/eval only evaluate it.
+# spread > 0 gives K speed-scaled variants (e.g. 0.2 -> speeds from 0.8x to 1.2x).
+defaults:
+  - loss: full
+  - _self_
+
+_target_: mfp.lit.TrajectoryLitModule
+net:
+  _target_: mfp.model.baselines.ConstantVelocity
+  spread: 0.0
+group_metrics: true

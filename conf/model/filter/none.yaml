@@ -1,0 +1,3 @@
+# @package model.net
+# w/o frequency filter: identity on the same embedding (Table 4)
+filter: none

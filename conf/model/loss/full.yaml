@@ -1,0 +1,11 @@
+# @package model.loss
+# alpha * L_reg + beta * L_cls + gamma * L_patch (paper eq. for the total loss).
+_target_: mfp.losses.TrajectoryLoss
+alpha: 1.0
+beta: 1.0
+gamma: 1.0
+reg_type: smooth_l1
+vel_weight: 1.0
+patch_len: null        # null: Fourier-adaptive patch length from the ground truth
+patch_stride: null
+scale: auto            # per-axis scale of the patch loss: auto = std of the training futures

@@ -1,0 +1,28 @@
+# The paper's full network (mfp/model/network.py) inside the training module (mfp/lit.py).
+# T_h, T_f, K and dt come from the data config at run time.
+defaults:
+  - net/mfp_schema      # typed fields for net (mfp/config.py)
+  - filter: moe
+  - attention: selective
+  - loss: full
+  - _self_
+
+_target_: mfp.lit.TrajectoryLitModule
+net:
+  _target_: mfp.model.network.MFPNet
+  hidden: 64
+  heads: 4
+  temporal_layers: 2
+  social_layers: 2
+  mode_layers: 2
+  experts: 3
+  patch_len: 4           # trend window (steps) at 10 Hz; the nuscenes experiment uses 2
+  patch_stride: 2
+  trend: true
+  social_attention: dense
+  dropout: 0.1
+lr: 2.0e-3
+weight_decay: 1.0e-2
+warmup_ratio: 0.05
+min_lr_ratio: 0.01
+group_metrics: true

@@ -1,0 +1,178 @@
+"""TrajectoryLitModule: the training logic around any model with the mfp output contract.
+
+The network (MFPNet, the constant-velocity baseline, or anything returning `traj` [B, K, T_f, 2]
+and `logits` [B, K] from a `SceneBatch`) holds the maths; this module holds the procedure:
+the total loss and each of its terms logged per stage, the data set's metric collection per
+stage (with per-manoeuvre breakdowns), AdamW with linear warm-up and cosine decay, and a guard
+that stops training on a non-finite loss naming the scenes of the offending batch (or skips the
+step, counted and logged, when `skip_nonfinite` is set).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Sequence
+
+import lightning as L
+import torch
+from torch import nn
+
+from mfp.data.batch import MANEUVERS, SceneBatch
+from mfp.data.frames import to_global_frame_batch
+from mfp.losses import TrajectoryLoss
+from mfp.metrics.modules import build_metrics
+
+log = logging.getLogger(__name__)
+
+
+class NonFiniteLossError(RuntimeError):
+    """Training produced a NaN/inf loss; the message names the batch's scenes."""
+
+
+def warmup_cosine(step: int, warmup: int, total: int, min_ratio: float) -> float:
+    """LR multiplier: linear warm-up over `warmup` steps, then cosine decay to `min_ratio`."""
+    if warmup > 0 and step < warmup:
+        return (step + 1) / warmup
+    progress = min(1.0, (step - warmup) / max(1, total - warmup))
+    return min_ratio + (1 - min_ratio) * 0.5 * (1 + math.cos(math.pi * progress))
+
+
+def flatten_metrics(values: dict) -> dict[str, torch.Tensor]:
+    """Flatten nested metric outputs ({name: {group: value}}) into 'name/group' keys."""
+    out = {}
+    for key, value in values.items():
+        if isinstance(value, dict):
+            out.update({f"{key}/{k}": v for k, v in flatten_metrics(value).items()})
+        else:
+            out[key] = value
+    return out
+
+
+class TrajectoryLitModule(L.LightningModule):
+    """Args:
+        net: the network (`forward(batch) -> {'traj', 'logits', ('vel')}`).
+        loss: the training objective (`mfp.losses.TrajectoryLoss`); None for parameter-free
+            baselines, which are only evaluated.
+        convention, ks: metric convention and reported K values of the data set.
+        lr, weight_decay, betas: AdamW settings.
+        warmup_steps: linear warm-up length (optimizer steps), or warmup_ratio of all steps.
+        min_lr_ratio: final LR as a fraction of `lr` after cosine decay.
+        skip_nonfinite: skip (and count) steps with a non-finite loss instead of stopping.
+        group_metrics: also report metrics per manoeuvre label.
+    """
+
+    def __init__(
+        self,
+        net: nn.Module,
+        loss: TrajectoryLoss | None = None,
+        convention: str = "argoverse",
+        ks: Sequence[int] = (6,),
+        lr: float = 1e-3,
+        weight_decay: float = 1e-2,
+        betas: Sequence[float] = (0.9, 0.999),
+        warmup_steps: int | None = None,
+        warmup_ratio: float = 0.05,
+        min_lr_ratio: float = 0.01,
+        skip_nonfinite: bool = False,
+        group_metrics: bool = True,
+    ) -> None:
+        super().__init__()
+        self.save_hyperparameters(ignore=["net", "loss"], logger=False)
+        self.net = net
+        self.loss_fn = loss if loss is not None else TrajectoryLoss()
+        groups = MANEUVERS if group_metrics else None
+        self.val_metrics = build_metrics(convention, ks, prefix="val/", groups=groups)
+        self.test_metrics = build_metrics(convention, ks, prefix="test/", groups=groups)
+        self.skipped_steps = 0
+
+    @property
+    def trainable(self) -> bool:
+        return any(p.requires_grad for p in self.net.parameters())
+
+    def forward(self, batch: SceneBatch) -> dict[str, torch.Tensor]:
+        return self.net(batch)
+
+    # ----------------------------------------------------------------------------- steps
+    def _losses(self, batch: SceneBatch, out: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        return self.loss_fn(out, batch.fut, batch.fut_mask)
+
+    def _log_losses(self, stage: str, losses: dict[str, torch.Tensor], batch_size: int) -> None:
+        on_step, sync = stage == "train", stage != "train"
+        self.log(f"{stage}/loss", losses["loss"], on_step=on_step, on_epoch=True,
+                 batch_size=batch_size, prog_bar=True, sync_dist=sync)
+        self.log_dict({f"{stage}/loss_{k}": v for k, v in losses.items() if k != "loss"},
+                      on_step=on_step, on_epoch=True, batch_size=batch_size, sync_dist=sync)
+
+    def training_step(self, batch: SceneBatch, batch_idx: int):
+        out = self.net(batch)
+        losses = self._losses(batch, out)
+        if not torch.isfinite(losses["loss"]):
+            ids = ", ".join(batch.scene_id[:8]) + (" ..." if len(batch.scene_id) > 8 else "")
+            terms = ", ".join(f"{k}={float(v):.4g}" for k, v in losses.items())
+            msg = (f"non-finite training loss at epoch {self.current_epoch}, batch {batch_idx} "
+                   f"({terms}); scenes: {ids}")
+            if not self.hparams.skip_nonfinite:
+                raise NonFiniteLossError(msg + ". Set trainer.skip_nonfinite=true to skip such "
+                                         "steps, or lower model.lr / check these scenes.")
+            self.skipped_steps += 1
+            log.warning("skipping step: %s (%d skipped so far)", msg, self.skipped_steps)
+            self.log("train/skipped_steps", float(self.skipped_steps), on_step=True, batch_size=1)
+            return None
+        self._log_losses("train", losses, batch.batch_size)
+        return losses["loss"]
+
+    def _eval_step(self, stage: str, batch: SceneBatch, metrics) -> None:
+        out = self.net(batch)
+        if batch.fut is None:
+            return
+        self._log_losses(stage, self._losses(batch, out), batch.batch_size)
+        probs = out["logits"].float().softmax(-1)
+        metrics.update(out["traj"].float(), batch.fut[:, 0].float(), probs=probs,
+                       valid=batch.fut_mask[:, 0], group=batch.maneuver)
+
+    def validation_step(self, batch: SceneBatch, batch_idx: int) -> None:
+        self._eval_step("val", batch, self.val_metrics)
+
+    def test_step(self, batch: SceneBatch, batch_idx: int) -> None:
+        self._eval_step("test", batch, self.test_metrics)
+
+    def _log_metrics(self, metrics) -> None:
+        values = flatten_metrics(metrics.compute())
+        # a group that saw no sample is absent; NaNs would poison dashboards and checkpoints
+        values = {k: v for k, v in values.items() if torch.isfinite(v)}
+        self.log_dict(values, sync_dist=False)  # torchmetrics already reduced across ranks
+        metrics.reset()
+
+    def on_validation_epoch_end(self) -> None:
+        self._log_metrics(self.val_metrics)
+
+    def on_test_epoch_end(self) -> None:
+        self._log_metrics(self.test_metrics)
+
+    def predict_step(self, batch: SceneBatch, batch_idx: int) -> dict:
+        """Predictions of the target in the data set's global frame (float64), with probabilities."""
+        out = self.net(batch)
+        traj = to_global_frame_batch(out["traj"], batch.origin, batch.heading)
+        return {"scene_id": batch.scene_id, "traj": traj.cpu(),
+                "probs": out["logits"].float().softmax(-1).cpu(),
+                "traj_local": out["traj"].float().cpu()}
+
+    # ----------------------------------------------------------------------------- optimisation
+    def configure_optimizers(self):
+        params = [p for p in self.net.parameters() if p.requires_grad]
+        if not params:
+            return None
+        hp = self.hparams
+        # no weight decay on biases, norms and embeddings (standard for transformers)
+        decay = [p for p in params if p.ndim >= 2]
+        no_decay = [p for p in params if p.ndim < 2]
+        opt = torch.optim.AdamW(
+            [{"params": decay, "weight_decay": hp.weight_decay},
+             {"params": no_decay, "weight_decay": 0.0}],
+            lr=hp.lr, betas=tuple(hp.betas))
+        total = max(1, int(self.trainer.estimated_stepping_batches))
+        warmup = hp.warmup_steps if hp.warmup_steps is not None else int(hp.warmup_ratio * total)
+        sched = torch.optim.lr_scheduler.LambdaLR(
+            opt, lambda step: warmup_cosine(step, warmup, total, hp.min_lr_ratio))
+        return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}

@@ -33,6 +33,15 @@ Open choices resolved:
   backward pass), and the layer zeroes them after the output projection.
 - `dense` runs through `F.scaled_dot_product_attention` (fused kernels); the other modes need
   the explicit score matrix.
+
+Speed (issue 7; each is the same function, pinned by the tests above):
+- `build_attention_mask` also builds an additive `-inf` bias once per batch; the explicit modes
+  add it to the scores once (in place) and derive both branches from the result
+  (softmax(-inf) = 0, ReLU(-inf)^2 = 0), instead of masking each branch separately.
+- The scale multiplies the queries `[B, h, L_q, d_k]`, not the larger score map.
+- The mixes are one `torch.lerp` each: `lerp(SA, DA, G) = G DA + (1 - G) SA`, and for
+  `weighted` `lerp(SA, DA, w_1)` (w_1 + w_2 = 1).
+- The gate's `[B, L_q, L_k, H]` hidden tensor is allocated once (ReLU and sigmoid in place).
 """
 
 from __future__ import annotations
@@ -53,18 +62,25 @@ class AttentionMask(NamedTuple):
     allowed: [B, 1, L_q or 1, L_k] bool, True where a query may attend to a key; rows with no
         allowed key are opened to every key (their output is zeroed via `rows`).
     rows: [B, L_q or 1, 1] bool, True for query rows that have at least one allowed key.
+    bias: [B, 1, L_q or 1, L_k] float, 0 where allowed and -inf elsewhere: added to the scores
+        once, it masks the softmax and (through ReLU) the sparse branch alike.
+    empty: `~rows`, kept so no layer recomputes it.
     """
 
     allowed: Tensor
     rows: Tensor
+    bias: Tensor
+    empty: Tensor
 
 
-def build_attention_mask(key_valid: Tensor, causal: bool = False) -> AttentionMask:
+def build_attention_mask(key_valid: Tensor, causal: bool = False,
+                         dtype: torch.dtype = torch.float32) -> AttentionMask:
     """Key padding (and optionally causal) mask.
 
     Args:
         key_valid: [B, L_k] bool, True for real keys.
         causal: self-attention over a time-ordered sequence (L_q = L_k): query a sees keys b <= a.
+        dtype: dtype of the additive `bias`.
     """
     allowed = key_valid[:, None, None, :]
     if causal:
@@ -72,7 +88,10 @@ def build_attention_mask(key_valid: Tensor, causal: bool = False) -> AttentionMa
         tril = torch.ones(length, length, dtype=torch.bool, device=key_valid.device).tril()
         allowed = allowed & tril
     has_key = allowed.any(dim=-1, keepdim=True)
-    return AttentionMask(allowed=allowed | ~has_key, rows=has_key[:, 0])
+    allowed = allowed | ~has_key
+    bias = torch.zeros(allowed.shape, dtype=dtype, device=key_valid.device)
+    bias = bias.masked_fill(~allowed, float("-inf"))
+    return AttentionMask(allowed=allowed, rows=has_key[:, 0], bias=bias, empty=~has_key[:, 0])
 
 
 class SelectiveAttention(nn.Module):
@@ -118,29 +137,33 @@ class SelectiveAttention(nn.Module):
         """G = sigmoid(MLP([s_a ; s_b])) without the concatenation: [B, 1, L_q, L_k]."""
         u = self.gate_q(query)  # [B, L_q, H]
         v = self.gate_k(context)  # [B, L_k, H]
-        hidden = torch.relu(u.unsqueeze(2) + v.unsqueeze(1))  # [B, L_q, L_k, H]
-        return torch.sigmoid(self.gate_out(hidden)).squeeze(-1).unsqueeze(1)
+        # in place: the [B, L_q, L_k, H] tensor is the gate's only L^2 cost, allocate it once
+        hidden = (u.unsqueeze(2) + v.unsqueeze(1)).relu_()
+        return self.gate_out(hidden).sigmoid_().squeeze(-1).unsqueeze(1)
 
     def forward(self, query: Tensor, context: Tensor, mask: AttentionMask) -> Tensor:
         b, l_q, _ = query.shape
         l_k = context.shape[1]
         q = self.q(query).view(b, l_q, self.heads, self.head_dim).transpose(1, 2)
-        k, v = self.kv(context).view(b, l_k, 2, self.heads, self.head_dim).permute(2, 0, 3, 1, 4)
+        kv = self.kv(context).view(b, l_k, 2, self.heads, self.head_dim)
+        k, v = kv.permute(2, 0, 3, 1, 4).unbind(0)
         if self.mode == "dense":
             out = F.scaled_dot_product_attention(
                 q, k, v, attn_mask=mask.allowed,
                 dropout_p=self.dropout if self.training else 0.0, scale=self.scale,
             )
         else:
-            scores = (q @ k.transpose(-1, -2)) * self.scale  # [B, h, L_q, L_k]
-            attn = torch.relu(scores).square().masked_fill(~mask.allowed, 0.0)
+            # scale the queries ([B, h, L_q, d_k]), not the larger score map; the -inf bias masks
+            # both branches: softmax gives 0 and ReLU(-inf)^2 = 0
+            scores = torch.matmul(q * self.scale, k.transpose(-1, -2)).add_(mask.bias)
+            attn = torch.relu(scores).square()  # [B, h, L_q, L_k]
             if self.mode != "sparse":
-                dense = scores.masked_fill(~mask.allowed, float("-inf")).softmax(dim=-1)
+                dense = scores.softmax(dim=-1)
                 if self.mode == "weighted":
-                    w = self.mix_logits.softmax(dim=0)
-                    attn = w[0] * dense + w[1] * attn
+                    # w_1 dense + w_2 sparse with w_1 + w_2 = 1
+                    attn = torch.lerp(attn, dense, self.mix_logits.softmax(dim=0)[0])
                 else:
-                    attn = attn + self.gate(query, context) * (dense - attn)
-            out = self.attn_drop(attn) @ v
+                    attn = torch.lerp(attn, dense, self.gate(query, context))
+            out = torch.matmul(self.attn_drop(attn), v)
         out = self.out(out.transpose(1, 2).reshape(b, l_q, self.dim))
-        return out.masked_fill(~mask.rows, 0.0)
+        return out.masked_fill(mask.empty, 0.0)

@@ -56,13 +56,18 @@ class AttentionBlock(nn.Module):
         )
         self.drop = nn.Dropout(dropout)
 
-    def forward(self, x: Tensor, mask: AttentionMask, context: Tensor | None = None) -> Tensor:
+    def forward(self, x: Tensor, mask: AttentionMask, context: Tensor | None = None, *,
+                last_only: bool = False) -> Tensor:
+        """`last_only` (self-attention): keys and values from every token of `x`, but only the
+        last token is updated and returned ([B, 1, D]); `mask` must then be that row's mask.
+        It is exactly the last row of the full block, at 1 / L_q of the query-side cost."""
         q = self.norm_q(x)
         if context is None:
             kv = q
+            if last_only:
+                x, q = x[:, -1:], q[:, -1:]
         else:
             assert self.norm_kv is not None, "built without cross=True"
             kv = self.norm_kv(context)
         x = x + self.drop(self.attn(q, kv, mask))
         return x + self.drop(self.ffn(self.norm_ff(x)))
-

@@ -19,6 +19,12 @@ Open choices resolved:
 - A final LayerNorm closes each branch (pre-norm stacks leave the residual stream
   unnormalised).
 - Trend width D_p equals the model width D.
+
+Speed: `forward` reads only the summary token, so the last block of each branch is run for
+that one query (keys and values from every token; `AttentionBlock(last_only=True)`), which is
+exactly the last row of the full block at 1 / L of its query-side cost (attention rows, gate,
+output projection, FFN). `encode` keeps the full stack for analysis; tests check
+`forward == encode[:, -1]`.
 """
 
 from __future__ import annotations
@@ -60,18 +66,29 @@ class TemporalBranch(nn.Module):
         )
         self.norm = nn.LayerNorm(dim)
 
-    def encode(self, tokens: Tensor, valid: Tensor) -> Tensor:
+    def _inputs(self, tokens: Tensor, valid: Tensor) -> tuple[Tensor, Tensor]:
         n = tokens.shape[0]
-        summary = self.summary.expand(n, 1, -1)
-        x = torch.cat([tokens + self.pos, summary], dim=1)
-        key_valid = torch.cat([valid, valid.new_ones(n, 1)], dim=1)
+        x = torch.cat([tokens + self.pos, self.summary.expand(n, 1, -1)], dim=1)
+        return x, torch.cat([valid, valid.new_ones(n, 1)], dim=1)
+
+    def encode(self, tokens: Tensor, valid: Tensor) -> Tensor:
+        x, key_valid = self._inputs(tokens, valid)
         mask = build_attention_mask(key_valid, causal=True)
         for block in self.blocks:
             x = block(x, mask)
         return self.norm(x)
 
     def forward(self, tokens: Tensor, valid: Tensor) -> Tensor:
-        return self.encode(tokens, valid)[:, -1]
+        # Equal to encode(...)[:, -1]: the last block only updates the summary token (the only
+        # state read afterwards); its causal row sees every valid key, a plain padding mask.
+        x, key_valid = self._inputs(tokens, valid)
+        if len(self.blocks) == 0:
+            return self.norm(x[:, -1])
+        mask = build_attention_mask(key_valid, causal=True)
+        for block in self.blocks[:-1]:
+            x = block(x, mask)
+        x = self.blocks[-1](x, build_attention_mask(key_valid), last_only=True)
+        return self.norm(x[:, 0])
 
 
 class TemporalEncoder(nn.Module):

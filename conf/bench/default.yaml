@@ -1,0 +1,19 @@
+# Latency / throughput protocol of `task=bench` (mfp/bench.py; see its docstring).
+backend: eager            # eager | compile (torch.compile, inductor) | onnxruntime (runs model.onnx)
+threads: 2                # torch.set_num_threads (and onnxruntime intra-op threads)
+warmup: 10                # untimed forwards per batch size
+iters: 100                # timed forwards per batch size (median and p90 reported)
+batch_sizes: [1, 32, 64]
+agents: 17                # scenes with >= 17 agents, cut to the target + 16 nearest; null: as they come
+sweep_agents: []          # e.g. [10, 25, 50, 100, 200, 300]: batch-1 latency vs agents, sweep.png
+sweep_iters: 30
+train: false              # also forward+backward throughput at train_batch
+train_batch: 64
+train_iters: 20
+train_dt: 0.1             # seconds per future step for the loss's velocity term (Argoverse)
+bf16: false               # also eager under CPU bf16 autocast: speed-up and minADE/minFDE effect
+onnx_path: null           # onnxruntime backend: an existing model.onnx (null: export one first)
+compile_mode: null        # torch.compile mode (null, reduce-overhead, max-autotune)
+scenes:
+  split: val              # split of the configured data set the scenes come from
+  num_scenes: 512

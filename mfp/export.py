@@ -1,0 +1,255 @@
+"""Deployable exports of a trained network (`task=export`): ONNX, TorchScript and torch.export.
+
+The network's input is a `SceneBatch`; exported graphs take its four model-relevant tensors
+instead (`TensorInputs`) and return `(traj, vel, logits)`:
+
+    hist [B, A, T_h, F] float32, hist_mask [B, A, T_h] bool, agent_mask [B, A] bool,
+    agent_type [B, A] int64  ->  traj [B, K, T_f, 2], vel [B, K, T_f, 2], logits [B, K]
+
+Batch (B) and agent (A) axes are dynamic in every file. `run_export` writes
+
+    model.onnx        ONNX (torch.onnx dynamo exporter, onnxscript); runs in onnxruntime
+    model.ts          TorchScript (torch.jit.trace; the forward has no data-dependent control
+                      flow, so the trace is the whole program)
+    model.pt2         torch.export program (torch.export.load(...).module())
+    export.json       the parity report: max |exported - eager| per output and file, on padded
+                      batches of real scenes of a shape different from the one traced
+
+and fails (`ExportParityError`) when a file differs from eager by more than `cfg["atol"]`
+(1e-4 by default). `onnx` / `onnxruntime` / `onnxscript` are the optional extra `export`
+(`pip install -e .[export]`); without them ONNX is reported as skipped with the reason.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+import torch
+from torch import Tensor, nn
+
+from mfp.data.batch import Scene, SceneBatch, collate_scenes
+
+INPUT_NAMES = ("hist", "hist_mask", "agent_mask", "agent_type")
+OUTPUT_NAMES = ("traj", "vel", "logits")
+
+
+class ExportParityError(RuntimeError):
+    """An exported file disagrees with the eager network by more than the tolerance."""
+
+
+class TensorInputs(nn.Module):
+    """`net` behind a tensors-only signature, the form exporters trace."""
+
+    def __init__(self, net: nn.Module) -> None:
+        super().__init__()
+        self.net = net
+
+    def forward(self, hist: Tensor, hist_mask: Tensor, agent_mask: Tensor,
+                agent_type: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        b = hist.shape[0]
+        batch = SceneBatch(hist=hist, hist_mask=hist_mask, agent_mask=agent_mask,
+                           agent_type=agent_type, origin=hist.new_zeros(b, 2),
+                           heading=hist.new_zeros(b), scene_id=[], maneuver=agent_type[:, 0])
+        out = self.net(batch)
+        return out["traj"], out["vel"], out["logits"]
+
+
+def batch_inputs(batch: SceneBatch) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    return batch.hist, batch.hist_mask, batch.agent_mask, batch.agent_type
+
+
+def _dims(max_batch: int = 4096, max_agents: int = 1024) -> tuple[dict, ...]:
+    b = torch.export.Dim("B", min=1, max=max_batch)
+    a = torch.export.Dim("A", min=1, max=max_agents)
+    return ({0: b, 1: a},) * 4
+
+
+def onnx_available() -> str | None:
+    """None when ONNX export and onnxruntime can run, else the reason they cannot."""
+    missing = []
+    for name in ("onnx", "onnxruntime", "onnxscript"):
+        try:
+            __import__(name)
+        except ImportError:
+            missing.append(name)
+    if missing:
+        return (f"{', '.join(missing)} not installed: pip install -e '.[export]' "
+                "(or pip install onnx onnxruntime onnxscript)")
+    return None
+
+
+def trace_program(net: nn.Module, example: SceneBatch) -> torch.export.ExportedProgram:
+    """torch.export of `net` with symbolic batch and agent axes."""
+    wrapped = TensorInputs(net).eval()
+    with torch.no_grad():
+        return torch.export.export(wrapped, batch_inputs(example), dynamic_shapes=_dims(),
+                                   strict=False)
+
+
+def export_onnx(net: nn.Module, example: SceneBatch, path: str | Path, opset: int = 18,
+                program: torch.export.ExportedProgram | None = None) -> Path:
+    """Write `net` as ONNX with dynamic batch and agent axes (the dynamo exporter, from
+    `program` when one was already traced)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    program = program if program is not None else trace_program(net, example)
+    with torch.no_grad():
+        onnx_program = torch.onnx.export(
+            program, dynamo=True, input_names=list(INPUT_NAMES),
+            output_names=list(OUTPUT_NAMES), opset_version=opset, optimize=True, verbose=False,
+        )
+    onnx_program.save(str(path))
+    return path
+
+
+def export_torchscript(net: nn.Module, example: SceneBatch, path: str | Path) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    wrapped = TensorInputs(net).eval()
+    with torch.no_grad():
+        traced = torch.jit.trace(wrapped, batch_inputs(example), check_trace=False)
+    traced.save(str(path))
+    return path
+
+
+def export_program(net: nn.Module, example: SceneBatch, path: str | Path,
+                   program: torch.export.ExportedProgram | None = None) -> Path:
+    """torch.export with symbolic batch and agent axes, saved as .pt2."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    program = program if program is not None else trace_program(net, example)
+    torch.export.save(program, str(path))
+    return path
+
+
+class OnnxRunner:
+    """Runs an ONNX file with onnxruntime on `SceneBatch`es; returns torch outputs."""
+
+    def __init__(self, path: str | Path, threads: int | None = None) -> None:
+        import onnxruntime as ort
+
+        options = ort.SessionOptions()
+        options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        if threads:
+            options.intra_op_num_threads = int(threads)
+            options.inter_op_num_threads = 1
+        # idle worker threads sleep instead of spinning: on a shared CPU (and when the bench
+        # interleaves eager and onnxruntime runs) spinning threads steal the cores
+        options.add_session_config_entry("session.intra_op.allow_spinning", "0")
+        self.session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+
+    def __call__(self, batch: SceneBatch) -> dict[str, Tensor]:
+        feed = {name: t.numpy() for name, t in zip(INPUT_NAMES, batch_inputs(batch))}
+        outs = self.session.run(list(OUTPUT_NAMES), feed)
+        return {name: torch.from_numpy(o) for name, o in zip(OUTPUT_NAMES, outs)}
+
+
+class ModuleRunner:
+    """Runs a TorchScript / torch.export module (tensor signature) on `SceneBatch`es."""
+
+    def __init__(self, module) -> None:
+        self.module = module
+
+    def __call__(self, batch: SceneBatch) -> dict[str, Tensor]:
+        with torch.inference_mode():
+            outs = self.module(*batch_inputs(batch))
+        return dict(zip(OUTPUT_NAMES, outs))
+
+
+def max_abs_diff(got: dict[str, Tensor], want: dict[str, Tensor]) -> dict[str, float]:
+    return {k: float((got[k].float() - want[k].float()).abs().max()) for k in OUTPUT_NAMES}
+
+
+def parity_batches(scenes: Sequence[Scene], sizes: Sequence[int] = (5, 3)) -> list[SceneBatch]:
+    """Padded batches of scenes with different agent counts (the most unequal first)."""
+    order = sorted(range(len(scenes)), key=lambda i: scenes[i].num_agents)
+    batches, start = [], 0
+    for size in sizes:
+        pick = order[start:start + size - 1] + [order[-1 - len(batches)]]
+        start += size - 1
+        batches.append(collate_scenes([scenes[i] for i in pick]))
+    return batches
+
+
+def run_export(net: nn.Module, scenes, cfg: dict, out_dir: str | Path) -> dict:
+    """Export `net` to the formats in `cfg["formats"]` and check parity on real scenes.
+
+    cfg keys (all optional): formats (default ["onnx", "torchscript", "export"]), atol (1e-4),
+    opset (18), example_scenes (scenes in the traced example batch, 2).
+    Returns the parity report, also written to `out_dir/export.json`.
+    """
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    scenes = list(scenes) if not isinstance(scenes, list) else scenes
+    formats = list(cfg.get("formats", ["onnx", "torchscript", "export"]))
+    atol = float(cfg.get("atol", 1e-4))
+    net = net.eval()
+    example = collate_scenes(scenes[: int(cfg.get("example_scenes", 2))])
+    checks = parity_batches(scenes)
+    with torch.inference_mode():
+        eager = [net(b) for b in checks]
+    report = {"atol": atol, "torch": torch.__version__, "files": {},
+              "check_batches": [list(b.hist.shape[:2]) for b in checks],
+              "example_batch": list(example.hist.shape[:2])}
+    # one torch.export trace serves both the .pt2 file and the ONNX exporter
+    program = trace_program(net, example) if {"onnx", "export"} & set(formats) else None
+    writers = {
+        "onnx": ("model.onnx", lambda p: export_onnx(net, example, p, int(cfg.get("opset", 18)),
+                                                     program),
+                 lambda p: OnnxRunner(p, cfg.get("threads"))),
+        "torchscript": ("model.ts", lambda p: export_torchscript(net, example, p),
+                        lambda p: ModuleRunner(torch.jit.load(str(p)))),
+        "export": ("model.pt2", lambda p: export_program(net, example, p, program),
+                   lambda p: ModuleRunner(torch.export.load(str(p)).module())),
+    }
+    failed = []
+    for fmt in formats:
+        if fmt not in writers:
+            raise ValueError(f"export format {fmt!r} is not one of {list(writers)}")
+        name, write, load = writers[fmt]
+        if fmt == "onnx" and (reason := onnx_available()) is not None:
+            report["files"][fmt] = {"skipped": reason}
+            continue
+        t0 = time.perf_counter()
+        path = write(out_dir / name)
+        runner = load(path)
+        diffs = [max_abs_diff(runner(b), e) for b, e in zip(checks, eager)]
+        worst = max(max(d.values()) for d in diffs)
+        report["files"][fmt] = {"path": str(path), "bytes": path.stat().st_size,
+                                "seconds": round(time.perf_counter() - t0, 2),
+                                "max_abs_diff": worst, "per_batch": diffs, "ok": worst <= atol}
+        if worst > atol:
+            failed.append(f"{fmt} ({worst:.2e})")
+    (out_dir / "export.json").write_text(json.dumps(report, indent=2))
+    for fmt, entry in report["files"].items():
+        shown = entry.get("skipped") or f"max |diff| {entry['max_abs_diff']:.2e} -> {entry['path']}"
+        print(f"{fmt:12s} {shown}")
+    if failed:
+        raise ExportParityError(f"exports differ from eager by more than {atol}: "
+                                f"{', '.join(failed)}; see {out_dir / 'export.json'}")
+    return report
+
+
+def main(argv: Sequence[str] | None = None) -> dict:
+    from mfp.bench import add_model_args, build_net, load_scenes, source_kwargs
+
+    parser = argparse.ArgumentParser(prog="python -m mfp.export", description=__doc__.splitlines()[0])
+    add_model_args(parser)
+    parser.add_argument("--formats", default="onnx,torchscript,export")
+    parser.add_argument("--atol", type=float, default=1e-4)
+    parser.add_argument("--out", default="outputs/export")
+    args = parser.parse_args(argv)
+    torch.manual_seed(args.seed)
+    net = build_net(args)
+    scenes = load_scenes(args.source, args.num_scenes, root=args.root, split=args.split,
+                         **source_kwargs(args))
+    return run_export(net, scenes, {"formats": args.formats.split(","), "atol": args.atol},
+                      args.out)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,102 @@
+"""`mfp.export`: ONNX, TorchScript and torch.export files match eager on padded real-scene
+batches, and the bench's onnxruntime backend predicts what eager predicts."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+
+from mfp.bench import load_scenes, make_batch, run_bench
+from mfp.data.batch import collate_scenes
+from mfp.export import (
+    ExportParityError,
+    ModuleRunner,
+    OnnxRunner,
+    max_abs_diff,
+    onnx_available,
+    parity_batches,
+    run_export,
+)
+from mfp.model import MFPNet
+
+SMALL = dict(hidden=16, heads=2, gate_hidden=8, ffn_mult=2, dropout=0.0)
+NO_ONNX = onnx_available()
+
+
+def _trained(net: MFPNet) -> MFPNet:
+    """Random gate outputs (zero at init would hide a wrong gate in the export)."""
+    for module in net.modules():
+        if hasattr(module, "gate_out"):
+            torch.nn.init.normal_(module.gate_out.weight)
+    return net.eval()
+
+
+@pytest.fixture(scope="module")
+def scenes():
+    return load_scenes("synthetic", 40)
+
+
+@pytest.fixture(scope="module")
+def net():
+    torch.manual_seed(0)
+    return _trained(MFPNet(**SMALL))
+
+
+@pytest.fixture(scope="module")
+def exported(net, scenes, tmp_path_factory):
+    """Every format, exported once for the module: (report, directory)."""
+    out = tmp_path_factory.mktemp("export")
+    return run_export(net, scenes, {}, out), out
+
+
+def test_parity_batches_are_padded(scenes) -> None:
+    for batch in parity_batches(scenes):
+        assert not bool(batch.agent_mask.all())  # padding agents present
+        assert not bool(batch.hist_mask[batch.agent_mask].all())  # and unobserved steps
+
+
+def test_every_format_matches_eager(net, scenes, exported) -> None:
+    report, tmp_path = exported
+    assert json.loads((tmp_path / "export.json").read_text()) == json.loads(json.dumps(report))
+    formats = ["torchscript", "export"]
+    if NO_ONNX is None:
+        formats.append("onnx")
+    else:  # without the extra, ONNX is reported as skipped with the reason
+        assert "pip install" in report["files"]["onnx"]["skipped"]
+    for fmt in formats:
+        entry = report["files"][fmt]
+        assert entry["ok"] and entry["max_abs_diff"] <= 1e-4
+    # dynamic axes: a batch and agent count unlike the traced example
+    batch = collate_scenes(scenes[10:17])
+    with torch.inference_mode():
+        want = net(batch)
+    runners = [ModuleRunner(torch.jit.load(str(tmp_path / "model.ts"))),
+               ModuleRunner(torch.export.load(str(tmp_path / "model.pt2")).module())]
+    if NO_ONNX is None:
+        runners.append(OnnxRunner(tmp_path / "model.onnx", threads=1))
+    for runner in runners:
+        assert max(max_abs_diff(runner(batch), want).values()) <= 1e-4
+
+
+def test_parity_failure_raises(net, scenes, tmp_path) -> None:
+    with pytest.raises(ExportParityError, match="torchscript"):
+        run_export(net, scenes, {"formats": ["torchscript"], "atol": -1.0}, tmp_path)
+    assert json.loads((tmp_path / "export.json").read_text())["files"]["torchscript"]["ok"] is False
+
+
+@pytest.mark.skipif(NO_ONNX is not None, reason=str(NO_ONNX))
+def test_onnxruntime_backend_equals_eager(net, scenes, exported, tmp_path) -> None:
+    path = exported[1] / "model.onnx"
+    report = run_bench(net, scenes, {"backend": "onnxruntime", "onnx_path": str(path),
+                                     "warmup": 1, "iters": 2, "batch_sizes": [3], "agents": 4,
+                                     "threads": 1}, tmp_path)
+    assert "error" not in report["backend"]
+    assert set(report["batches"]["3"]["timings"]) == {"model[onnxruntime]", "model[eager]"}
+    batch = make_batch(scenes, 6)
+    with torch.inference_mode():
+        want = net(batch)
+    got = OnnxRunner(path, threads=1)(batch)
+    assert max(max_abs_diff(got, want).values()) <= 1e-4
+    torch.testing.assert_close(got["traj"], want["traj"], atol=1e-4, rtol=0)

@@ -22,6 +22,17 @@ ckpt_path: null        # eval/predict: a checkpoint; train: `last` or a path res
 optimized_metric: ${data.main_metric}   # what a sweeper minimises
 tags: [default]
 print_config: true
+eval:                  # evaluation under corrupted histories (val/test/predict; never training)
+  corruption:
+    outlier_rate: 0.0    # fraction of observed steps hit by a spike
+    outlier_magnitude: [1.0, 4.0]   # spike size range (m)
+    noise_std: 0.0       # Gaussian noise per axis (m)
+    seed: 0
+plot:                  # task=plot (mfp/viz.py): a grid and one PNG per scene, balanced manoeuvres
+  num_scenes: 16
+  split: val
+  cols: 4
+  seed: 0
 export:                # task=export (mfp/export.py): formats and the parity tolerance vs eager
   formats: [onnx, torchscript, export]
   atol: 1.0e-4

@@ -546,7 +546,9 @@ def build_net(args: argparse.Namespace, extra: Mapping | None = None) -> nn.Modu
               **dict(extra or {})}
     net = MFPNet(**kwargs)
     if args.ckpt:
-        state = torch.load(args.ckpt, map_location="cpu", weights_only=False)
+        from mfp.callbacks import load_checkpoint  # weights_only=True: no pickled code runs
+
+        state = load_checkpoint(args.ckpt)
         state = state.get("state_dict", state)
         prefix = "net."
         if any(k.startswith(prefix) for k in state):

@@ -12,9 +12,11 @@ from __future__ import annotations
 
 import logging
 import math
+import random
 from collections.abc import Sequence
 
 import lightning as L
+import numpy as np
 import torch
 from torch import nn
 
@@ -27,7 +29,36 @@ log = logging.getLogger(__name__)
 
 
 class NonFiniteLossError(RuntimeError):
-    """Training produced a NaN/inf loss; the message names the batch's scenes."""
+    """Training produced a NaN/inf loss or gradient; the message names the batch's scenes."""
+
+
+def rng_states() -> dict:
+    """Every random stream training draws from (torch CPU and CUDA, numpy, python `random`), in
+    a form `torch.load(weights_only=True)` reads back (tensors, lists, numbers)."""
+    name, keys, pos, has_gauss, cached = np.random.get_state()  # noqa: NPY002 - the global stream
+    version, internal, gauss_next = random.getstate()
+    states = {"torch": torch.get_rng_state(),
+              "numpy": [str(name), torch.from_numpy(np.asarray(keys, np.int64)), int(pos),
+                        int(has_gauss), float(cached)],
+              "python": [int(version), list(internal), gauss_next]}
+    if torch.cuda.is_available() and torch.cuda.is_initialized():
+        states["cuda"] = torch.cuda.get_rng_state_all()
+    return states
+
+
+def set_rng_states(states: dict) -> None:
+    """Restore what `rng_states` captured."""
+    torch.set_rng_state(states["torch"])
+    name, keys, pos, has_gauss, cached = states["numpy"]
+    np.random.set_state((name, keys.numpy().astype(np.uint32), pos, has_gauss, cached))  # noqa: NPY002
+    version, internal, gauss_next = states["python"]
+    random.setstate((version, tuple(internal), gauss_next))
+    if "cuda" in states and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(states["cuda"])
+
+
+def _scene_list(ids: Sequence[str], limit: int = 8) -> str:
+    return ", ".join(ids[:limit]) + (" ..." if len(ids) > limit else "")
 
 
 def warmup_cosine(step: int, warmup: int, total: int, min_ratio: float) -> float:
@@ -85,6 +116,8 @@ class TrajectoryLitModule(L.LightningModule):
         self.val_metrics = build_metrics(convention, ks, prefix="val/", groups=groups)
         self.test_metrics = build_metrics(convention, ks, prefix="test/", groups=groups)
         self.skipped_steps = 0
+        self._batch_ids: list[str] = []
+        self._rng_to_restore: dict | None = None
 
     @property
     def trainable(self) -> bool:
@@ -105,22 +138,57 @@ class TrajectoryLitModule(L.LightningModule):
                       on_step=on_step, on_epoch=True, batch_size=batch_size, sync_dist=sync)
 
     def training_step(self, batch: SceneBatch, batch_idx: int):
+        self._batch_ids = list(batch.scene_id)
         out = self.net(batch)
         losses = self._losses(batch, out)
         if not torch.isfinite(losses["loss"]):
-            ids = ", ".join(batch.scene_id[:8]) + (" ..." if len(batch.scene_id) > 8 else "")
             terms = ", ".join(f"{k}={float(v):.4g}" for k, v in losses.items())
-            msg = (f"non-finite training loss at epoch {self.current_epoch}, batch {batch_idx} "
-                   f"({terms}); scenes: {ids}")
-            if not self.hparams.skip_nonfinite:
-                raise NonFiniteLossError(msg + ". Set trainer.skip_nonfinite=true to skip such "
-                                         "steps, or lower model.lr / check these scenes.")
-            self.skipped_steps += 1
-            log.warning("skipping step: %s (%d skipped so far)", msg, self.skipped_steps)
-            self.log("train/skipped_steps", float(self.skipped_steps), on_step=True, batch_size=1)
+            self._nonfinite(f"non-finite training loss at epoch {self.current_epoch}, batch "
+                            f"{batch_idx} ({terms}); scenes: {_scene_list(batch.scene_id)}")
             return None
         self._log_losses("train", losses, batch.batch_size)
         return losses["loss"]
+
+    def _nonfinite(self, msg: str) -> None:
+        """Stop with `msg`, or (skip_nonfinite) count, log and go on without this step."""
+        if not self.hparams.skip_nonfinite:
+            raise NonFiniteLossError(msg + ". Set trainer.skip_nonfinite=true to skip such "
+                                     "steps, or lower model.lr / check these scenes.")
+        self.skipped_steps += 1
+        log.warning("skipping step: %s (%d skipped so far)", msg, self.skipped_steps)
+        self.log("train/skipped_steps", float(self.skipped_steps), on_step=True, batch_size=1)
+
+    def on_before_optimizer_step(self, optimizer) -> None:
+        """A finite loss can still give NaN/inf gradients (an overflow in backward): stop naming
+        the batch's scenes, or drop the gradients so the optimizer leaves every weight as it is.
+        Runs before gradient clipping, which would spread one NaN over every parameter."""
+        grads = [p.grad for g in optimizer.param_groups for p in g["params"] if p.grad is not None]
+        if not grads or all(bool(torch.isfinite(g).all()) for g in grads):
+            return
+        names = [n for n, p in self.named_parameters()
+                 if p.grad is not None and not bool(torch.isfinite(p.grad).all())]
+        self._nonfinite(f"non-finite gradients at epoch {self.current_epoch}, step "
+                        f"{self.global_step} (in {len(names)} parameters, first {names[:3]}); "
+                        f"scenes: {_scene_list(self._batch_ids)}")
+        optimizer.zero_grad(set_to_none=True)
+
+    # ----------------------------------------------------------------------------- resuming
+    def on_save_checkpoint(self, checkpoint: dict) -> None:
+        """Every RNG state and the skip counter travel with the checkpoint, so a resumed run
+        draws the same dropout masks as an uninterrupted one."""
+        checkpoint["rng_states"] = rng_states()
+        checkpoint["skipped_steps"] = int(self.skipped_steps)
+
+    def on_load_checkpoint(self, checkpoint: dict) -> None:
+        self._rng_to_restore = checkpoint.get("rng_states")
+        self.skipped_steps = int(checkpoint.get("skipped_steps", 0))
+
+    def on_train_start(self) -> None:
+        # Restored here, not on load: after the sanity check and after the train loader's
+        # iterator exists, the two things that happen on resume but not in an uninterrupted run.
+        if self._rng_to_restore is not None:
+            set_rng_states(self._rng_to_restore)
+            self._rng_to_restore = None
 
     def _eval_step(self, stage: str, batch: SceneBatch, metrics) -> None:
         out = self.net(batch)

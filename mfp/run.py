@@ -12,6 +12,13 @@ sweeper optimises.
 - predict: predictions of the predict split in the data set's global frame (`predictions.npz`,
   plus the data set's submission file where a writer exists).
 - bench / export: latency protocol and deployable exports (mfp/bench.py, mfp/export.py).
+
+Failures: train/eval/predict write `metrics.json` also when they raise (`status: failed` and the
+`error`). A single run then re-raises; a multirun job logs the traceback to its `<task>.log` and
+returns NaN instead, so the sweep's other jobs still run (Hydra's sweepers stop a sweep at a job
+that raises) and experiments/tables.py marks the row. Resuming (`ckpt_path=last`) continues
+bit-identically on CPU: checkpoints carry every RNG state and the position in the epoch's batch
+order, and are written atomically (a kill never leaves a half-written last.ckpt).
 """
 
 from __future__ import annotations
@@ -148,7 +155,13 @@ def _new_wandb_id(out: Path) -> str:
 def build_trainer(cfg: DictConfig, callbacks: list, loggers: list) -> L.Trainer:
     trainer_cfg = OmegaConf.to_container(cfg.trainer, resolve=True)
     trainer_cfg.pop("skip_nonfinite", None)
-    return hydra.utils.instantiate(trainer_cfg, callbacks=callbacks, logger=loggers or False)
+    from mfp.callbacks import AtomicCheckpointIO
+
+    plugins = list(trainer_cfg.pop("plugins", None) or [])
+    if not any("CheckpointIO" in str(p) for p in plugins):
+        plugins.append(AtomicCheckpointIO())  # a kill never leaves a half-written last.ckpt
+    return hydra.utils.instantiate(trainer_cfg, callbacks=callbacks, logger=loggers or False,
+                                   plugins=plugins)
 
 
 def resolve_ckpt(cfg: DictConfig, out: Path) -> str | None:
@@ -185,77 +198,33 @@ def write_json(path: Path, payload: dict) -> None:
 
 # ----------------------------------------------------------------------------- tasks
 def run(cfg: DictConfig) -> float | None:
-    """Run `cfg.task`; returns the value of `cfg.optimized_metric` where the task computes it."""
+    """Run `cfg.task`; returns the value of `cfg.optimized_metric` where the task computes it.
+
+    train/eval/predict always leave a `metrics.json` in the run directory, also when they raise:
+    then with `status: failed` and the `error`, so a sweep's tables can mark the job.
+    """
     started = time.perf_counter()
     out = output_dir(cfg)
     out.mkdir(parents=True, exist_ok=True)
     if cfg.get("print_config", True):
         print(OmegaConf.to_yaml(cfg, resolve=True))
-    L.seed_everything(cfg.seed, workers=True)
     task = str(cfg.task.value if hasattr(cfg.task, "value") else cfg.task)
-    datamodule = hydra.utils.instantiate(cfg.data, _recursive_=True)
-    datamodule.prepare_data()
-    datamodule.setup("fit" if task == "train" else None)
-    net = build_net(cfg, datamodule)
-    if task == "bench":
-        from mfp.tasks import run_bench_task
-
-        return run_bench_task(cfg, datamodule, net, out)
-    if task == "export":
-        from mfp.tasks import run_export_task
-
-        return run_export_task(cfg, datamodule, net, out)
-    module = build_module(cfg, datamodule, net)
-    from mfp.callbacks import cache_keys
-
-    run_info = {"config": OmegaConf.to_yaml(cfg, resolve=True), "git_revision": git_revision(),
-                "cache_keys": cache_keys(datamodule), "run_name": cfg.run_name}
-    ckpt = resolve_ckpt(cfg, out)
-    if ckpt is not None:
-        from mfp.callbacks import check_checkpoint
-
-        resume_info = check_checkpoint(ckpt, run_info)
-    else:
-        resume_info = {}
-    callbacks = build_callbacks(cfg, run_info)
-    loggers = build_loggers(cfg, out, resume_info.get("wandb_id"))
-    trainer = build_trainer(cfg, callbacks, loggers)
+    if task in ("bench", "export"):
+        return _run_tool(cfg, task, out)
     result: dict[str, Any] = {"task": task, "run_name": cfg.run_name, "tags": list(cfg.tags),
-                              "seed": int(cfg.seed), "git_revision": run_info["git_revision"],
-                              "parameters": sum(p.numel() for p in module.net.parameters()),
-                              "trainable_parameters": sum(p.numel() for p in module.net.parameters()
-                                                          if p.requires_grad),
-                              "data": {"source": datamodule.source.name,
-                                       "convention": datamodule.convention,
-                                       "ks": list(datamodule.ks),
-                                       "timing": dataclasses.asdict(datamodule.timing)},
-                              "cache_keys": run_info["cache_keys"]}
+                              "seed": int(cfg.seed), "status": "running"}
+    loggers: list = []
     try:
-        if task == "train":
-            eval_ckpt = None
-            if module.trainable:
-                fit_started = time.perf_counter()
-                trainer.fit(module, datamodule=datamodule, ckpt_path=ckpt)
-                result["fit_time_s"] = time.perf_counter() - fit_started
-                result["epochs"] = int(trainer.current_epoch)
-                best = getattr(trainer.checkpoint_callback, "best_model_path", "") or None
-                eval_ckpt = best
-                result["best_checkpoint"] = best
-            result.update(_evaluate(trainer, module, datamodule, eval_ckpt))
-        elif task == "eval":
-            if module.trainable and ckpt is None:
-                raise ValueError("task=eval needs ckpt_path=<checkpoint> for a trained model "
-                                 "(only parameter-free baselines such as model=cv run without)")
-            result["checkpoint"] = ckpt
-            result.update(_evaluate(trainer, module, datamodule, ckpt))
-        elif task == "predict":
-            if module.trainable and ckpt is None:
-                raise ValueError("task=predict needs ckpt_path=<checkpoint>")
-            result.update(_predict(trainer, module, datamodule, ckpt, out))
-        else:
-            raise ValueError(f"task={task} is not one of train, eval, predict, bench, export")
+        _run_task(cfg, task, out, result, loggers)
+        result["status"] = "ok"
+    except BaseException as err:
+        result["status"] = "failed"
+        result["error"] = f"{type(err).__name__}: {err}"
+        raise
     finally:
         result["wall_time_s"] = time.perf_counter() - started
+        _learning_curves(out, str(cfg.data.get("main_metric") or cfg.get("optimized_metric")),
+                         result)
         write_json(out / "metrics.json", result)
         _finish_loggers(loggers)
     metric = cfg.get("optimized_metric")
@@ -263,6 +232,98 @@ def run(cfg: DictConfig) -> float | None:
         if metric and metric in result.get(stage, {}):
             return float(result[stage][metric])
     return None
+
+
+def _run_tool(cfg: DictConfig, task: str, out: Path) -> None:
+    """task=bench / task=export: they write their own reports (bench.json, export files)."""
+    L.seed_everything(cfg.seed, workers=True)
+    datamodule = hydra.utils.instantiate(cfg.data, _recursive_=True)
+    datamodule.prepare_data()
+    datamodule.setup(None)
+    net = build_net(cfg, datamodule)
+    if task == "bench":
+        from mfp.tasks import run_bench_task
+
+        return run_bench_task(cfg, datamodule, net, out)
+    from mfp.tasks import run_export_task
+
+    return run_export_task(cfg, datamodule, net, out)
+
+
+def _run_task(cfg: DictConfig, task: str, out: Path, result: dict, loggers: list) -> None:
+    """train / eval / predict; fills `result` (what metrics.json says) and `loggers` as it goes."""
+    L.seed_everything(cfg.seed, workers=True)
+    datamodule = hydra.utils.instantiate(cfg.data, _recursive_=True)
+    corruption = _corruption(cfg, datamodule)
+    if corruption is not None:
+        datamodule.corruption = corruption
+        result["corruption"] = OmegaConf.to_container(cfg.eval.corruption, resolve=True)
+    datamodule.prepare_data()
+    datamodule.setup("fit" if task == "train" else None)
+    net = build_net(cfg, datamodule)
+    module = build_module(cfg, datamodule, net)
+    from mfp.callbacks import cache_keys
+
+    run_info = {"config": OmegaConf.to_yaml(cfg, resolve=True), "git_revision": git_revision(),
+                "cache_keys": cache_keys(datamodule), "run_name": cfg.run_name}
+    result.update({"git_revision": run_info["git_revision"],
+                   "parameters": sum(p.numel() for p in module.net.parameters()),
+                   "trainable_parameters": sum(p.numel() for p in module.net.parameters()
+                                               if p.requires_grad),
+                   "data": {"source": datamodule.source.name,
+                            "convention": datamodule.convention,
+                            "ks": list(datamodule.ks),
+                            "timing": dataclasses.asdict(datamodule.timing)},
+                   "cache_keys": run_info["cache_keys"]})
+    ckpt = resolve_ckpt(cfg, out)
+    if ckpt is not None:
+        from mfp.callbacks import check_checkpoint
+
+        resume_info = check_checkpoint(ckpt, run_info, module)
+    else:
+        resume_info = {}
+    callbacks = build_callbacks(cfg, run_info)
+    loggers.extend(build_loggers(cfg, out, resume_info.get("wandb_id")))
+    trainer = build_trainer(cfg, callbacks, loggers)
+    if task == "train":
+        eval_ckpt = None
+        if module.trainable:
+            fit_started = time.perf_counter()
+            try:
+                trainer.fit(module, datamodule=datamodule, ckpt_path=ckpt)
+            finally:
+                result["skipped_nonfinite_steps"] = int(module.skipped_steps)
+            result["fit_time_s"] = time.perf_counter() - fit_started
+            result["epochs"] = int(trainer.current_epoch)
+            best = getattr(trainer.checkpoint_callback, "best_model_path", "") or None
+            eval_ckpt = best
+            result["best_checkpoint"] = best
+        result.update(_evaluate(trainer, module, datamodule, eval_ckpt))
+    elif task == "eval":
+        if module.trainable and ckpt is None:
+            raise ValueError("task=eval needs ckpt_path=<checkpoint> for a trained model "
+                             "(only parameter-free baselines such as model=cv run without)")
+        result["checkpoint"] = ckpt
+        result.update(_evaluate(trainer, module, datamodule, ckpt))
+    elif task == "predict":
+        if module.trainable and ckpt is None:
+            raise ValueError("task=predict needs ckpt_path=<checkpoint>")
+        result.update(_predict(trainer, module, datamodule, ckpt, out))
+    elif task == "plot":
+        result.update(_plot(cfg, module, datamodule, ckpt, out))
+    else:
+        raise ValueError(f"task={task} is not one of train, eval, predict, plot, bench, export")
+
+
+def _corruption(cfg: DictConfig, datamodule):
+    """`eval.corruption` as the evaluation loaders' collate, or None when it is off."""
+    spec = (cfg.get("eval") or {}).get("corruption")
+    if not spec:
+        return None
+    from mfp.data.corruption import Corruption
+
+    corruption = Corruption(dt=datamodule.timing.dt, **OmegaConf.to_container(spec, resolve=True))
+    return corruption if corruption.active else None
 
 
 def _evaluate(trainer, module, datamodule, ckpt) -> dict:
@@ -295,6 +356,49 @@ def _predict(trainer, module, datamodule, ckpt, out: Path) -> dict:
     return result
 
 
+def _plot(cfg: DictConfig, module, datamodule, ckpt, out: Path) -> dict:
+    """A grid of scenes with predictions and one PNG per scene, balanced over manoeuvres."""
+    from mfp import viz
+    from mfp.callbacks import load_checkpoint
+
+    if ckpt is not None:
+        module.load_state_dict(load_checkpoint(ckpt)["state_dict"])
+    pcfg = cfg.get("plot") or {}
+    role = {"train": "train", "test": "test"}.get(pcfg.get("split", "val"), "val")
+    datamodule.setup({"train": "fit", "val": "validate"}.get(role, role))
+    ds = datamodule.datasets[role]
+    idx = viz.choose_examples(ds, int(pcfg.get("num_scenes", 16)), seed=int(pcfg.get("seed", 0)))
+    batch = ds.__getitems__(idx)
+    if datamodule.corruption is not None and datamodule.corruption.active:
+        batch = datamodule.corruption(batch)
+    module.eval()
+    with torch.no_grad():
+        pred = module.net(batch)
+    items = viz.batch_items(batch, pred)
+    files = [str(viz.save(viz.plot_grid(items, cols=int(pcfg.get("cols", 4)),
+                                        suptitle=f"{cfg.run_name}: {role} scenes"),
+                          out / "plots" / "scenes.png"))]
+    for item, sid in zip(items, batch.scene_id):
+        fig = viz.plot_grid([item], cols=1, size=4.5)
+        safe = "".join(c if c.isalnum() or c in "-_." else "_" for c in sid)
+        files.append(str(viz.save(fig, out / "plots" / f"scene_{safe}.png")))
+    return {"plots": files}
+
+
+def _learning_curves(out: Path, main_metric: str, result: dict) -> None:
+    """Learning curves from the CSV log of this run (if it logged one while training)."""
+    csv_path = out / "csv" / "metrics.csv"
+    if result.get("task") != "train" or not csv_path.exists():
+        return
+    from mfp import viz
+
+    try:
+        result["learning_curves"] = str(viz.plot_learning_curves(
+            csv_path, out / "plots" / "learning_curves.png", main_metric))
+    except Exception as err:  # noqa: BLE001 - a plot must never cost the run its metrics.json
+        log.warning("learning curves not plotted: %s", err)
+
+
 def _finish_loggers(loggers: list) -> None:
     """Close each dashboard run so the next multirun job starts a fresh one."""
     for lg in loggers:
@@ -312,9 +416,30 @@ def _finish_loggers(loggers: list) -> None:
                 log.warning("closing logger %s failed: %s", type(lg).__name__, err)
 
 
+def _in_multirun() -> bool:
+    from hydra.core.hydra_config import HydraConfig
+    from hydra.types import RunMode
+
+    try:
+        return HydraConfig.get().mode == RunMode.MULTIRUN
+    except ValueError:  # no Hydra config: called as a function
+        return False
+
+
 @hydra.main(version_base="1.3", config_path=CONF_DIR, config_name="config")
 def main(cfg: DictConfig) -> float | None:
-    return run(cfg)
+    """A single run raises on failure. A multirun job that raises is logged (with its traceback,
+    in the job's <task>.log), recorded in its metrics.json (`status: failed`, `error`) and
+    returns NaN, so the sweep's other jobs still run and keep their results (a sweeper such as
+    Optuna records the trial as failed); experiments/tables.py marks its row failed."""
+    if not _in_multirun():
+        return run(cfg)
+    try:
+        return run(cfg)
+    except Exception as err:  # noqa: BLE001 - one failed job must not end the sweep
+        log.exception("this job failed (%s: %s); the sweep's other jobs go on", type(err).__name__,
+                      err)
+        return float("nan")
 
 
 if __name__ == "__main__":

@@ -2,7 +2,7 @@
 # Trainer is built and makes steps with a NaN/inf loss be skipped and counted instead of stopping.
 _target_: lightning.Trainer
 default_root_dir: ${paths.output_dir}
-max_epochs: 8
+max_epochs: 4
 min_epochs: 1
 accelerator: cpu
 devices: 1

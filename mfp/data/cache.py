@@ -161,8 +161,10 @@ def build_cache(source: SceneSource, split: str, root: str | os.PathLike, num_wo
     """
     final, key = cache_dir(root, source, split)
     with _file_lock(final.with_name(final.name + ".lock")):
+        _remove_leftovers(final)
         problem = check_cache(final, key, verify=verify)
         if problem is None:
+            shutil.rmtree(final.with_name(".build-" + final.name), ignore_errors=True)
             return final
         if final.exists():
             log.warning("cache %s is unusable (%s); rebuilding it", final, problem)
@@ -175,6 +177,19 @@ def build_cache(source: SceneSource, split: str, root: str | os.PathLike, num_wo
                          "new cache", source.name, split, key[:16], ", ".join(stale))
         _build(source, split, final, key, num_workers, progress)
         return final
+
+
+def _remove_leftovers(final: Path) -> None:
+    """Remove what killed builders left: half-assembled caches and half-written shards.
+
+    Runs under the cache's lock, so no live builder owns them. Finished shards stay (reused).
+    """
+    for tmp in final.parent.glob(final.name + ".tmp-*"):
+        log.info("removing %s, left by a killed build", tmp)
+        shutil.rmtree(tmp, ignore_errors=True)
+    work = final.with_name(".build-" + final.name)
+    for tmp in work.glob("*.tmp-*") if work.is_dir() else []:
+        tmp.unlink(missing_ok=True)
 
 
 def _build(source, split, final: Path, key: str, num_workers: int, progress: bool) -> None:

@@ -8,6 +8,13 @@ Batches are assembled by `CachedScenes.__getitems__` (one vectorised gather per 
 so the collate step is a pass-through. Optional augmentation rotates whole training scenes by a
 random angle about the target (positions, velocities and futures together); evaluation splits
 are never augmented.
+
+Resuming: `state_dict` (saved by Lightning in every checkpoint) records the training order's
+epoch and how many of its batches were trained on; after `load_state_dict` the next training
+loader starts there, so a run killed mid-epoch and resumed trains on exactly the batches an
+uninterrupted run would. Loaders draw from their own generator, never the global torch RNG, so
+dropout's random stream does not depend on how often loaders were iterated. (With
+`augment_rotation`, the one batch prefetched before the RNG state is restored gets another angle.)
 """
 
 from __future__ import annotations
@@ -74,6 +81,11 @@ class SizeBucketBatchSampler(torch.utils.data.Sampler[list[int]]):
     evaluation (`shuffle=False`) scenes are simply taken in order of agent count.
 
     Under DDP each rank takes every world_size-th batch of the same permutation.
+
+    Resuming: `start_at(epoch, batch)` makes the next iteration serve that epoch's batches from
+    index `batch` on (the ones a killed run had not trained on yet), so a resumed run sees the
+    same batches in the same order as an uninterrupted one. The order of an epoch depends only
+    on (seed, epoch), never on the global RNG.
     """
 
     def __init__(self, counts, batch_size: int, shuffle: bool, seed: int = 0,
@@ -86,14 +98,22 @@ class SizeBucketBatchSampler(torch.utils.data.Sampler[list[int]]):
         self.drop_last = drop_last
         self.rank, self.world_size = int(rank), int(world_size)
         self.epoch = 0
+        self.served_epoch = 0  # the epoch of the batches the current iteration serves
+        self._skip = 0
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch = int(epoch)
 
-    def _batches(self) -> list[list[int]]:
+    def start_at(self, epoch: int, batch: int) -> None:
+        """Let the next iteration serve epoch `epoch` from its batch `batch` on (resume)."""
+        if batch < 0 or batch > len(self):
+            raise ValueError(f"cannot resume at batch {batch} of an epoch of {len(self)} batches")
+        self.epoch, self._skip = int(epoch), int(batch)
+
+    def _batches(self, epoch: int) -> list[list[int]]:
         n = len(self.counts)
         if self.shuffle:
-            g = torch.Generator().manual_seed(self.seed + self.epoch)
+            g = torch.Generator().manual_seed(self.seed + epoch)
             order = torch.randperm(n, generator=g)
             pools = [order[i:i + self.pool] for i in range(0, n, self.pool)]
             pools = [p[torch.argsort(self.counts[p], stable=True)] for p in pools]
@@ -108,10 +128,18 @@ class SizeBucketBatchSampler(torch.utils.data.Sampler[list[int]]):
         return batches[self.rank::self.world_size]
 
     def __iter__(self):
-        self.epoch_batches = self._batches()
+        # A generator: nothing happens until the first batch is asked for. DataLoader calls
+        # iter() twice on its first multi-process iteration and drops one iterator unstarted;
+        # an eager __iter__ would advance the epoch twice there (serving epoch 1's order in
+        # epoch 0, then again in epoch 1).
+        return self._serve()
+
+    def _serve(self):
+        epoch, skip = self.epoch, self._skip
+        self.served_epoch, self._skip = epoch, 0
         # the epoch advances by itself so a run without set_epoch still reshuffles
-        self.epoch += 1
-        return iter(self.epoch_batches)
+        self.epoch = epoch + 1
+        yield from self._batches(epoch)[skip:]
 
     def __len__(self) -> int:
         n = len(self.counts)
@@ -181,6 +209,9 @@ class TrajectoryDataModule(L.LightningDataModule):
         self.persistent_workers = bool(persistent_workers)
         self.progress = bool(progress)
         self.datasets: dict[str, CachedScenes] = {}
+        self.train_sampler: SizeBucketBatchSampler | None = None
+        self._resume: dict | None = None
+        self.corruption = None  # mfp.data.corruption.Corruption for val/test/predict, set by run
 
     @property
     def timing(self):
@@ -225,11 +256,18 @@ class TrajectoryDataModule(L.LightningDataModule):
             self.setup(None if role == "train" else {"val": "validate"}.get(role, role))
         train = role == "train"
         collate = RandomRotation() if (train and self.augment_rotation) else collate_scenes
+        if not train and self.corruption is not None and self.corruption.active:
+            collate = self.corruption  # evaluation under corrupted histories (eval.corruption)
         ds = self.datasets[role]
         batch_size = self.batch_size if train else self.eval_batch_size
         common = dict(num_workers=self.num_workers, collate_fn=collate, pin_memory=self.pin_memory,
                       persistent_workers=self.persistent_workers and self.num_workers > 0)
-        if self.bucket_by_size:
+        # A loader of its own generator: iterating it never draws from the global torch RNG, so
+        # dropout's random stream is the same whether or not a run was interrupted and resumed
+        # (DataLoader draws its workers' base seed from this generator at every iter()).
+        common["generator"] = torch.Generator().manual_seed(self.seed)
+        # predict keeps the data set's order (Lightning also rebuilds its batch sampler there)
+        if self.bucket_by_size and role != "predict":
             rank, world = 0, 1
             if self.trainer is not None and train:
                 rank, world = self.trainer.global_rank, self.trainer.world_size
@@ -237,6 +275,8 @@ class TrajectoryDataModule(L.LightningDataModule):
                                              rank=rank, world_size=world)
             if self.trainer is not None and train:
                 sampler.set_epoch(self.trainer.current_epoch)
+                self._resume_sampler(sampler)
+                self.train_sampler = sampler
             return DataLoader(ds, batch_sampler=sampler, **common)
         if train and self.trainer is not None and self.trainer.world_size > 1:
             sampler = torch.utils.data.DistributedSampler(
@@ -244,6 +284,40 @@ class TrajectoryDataModule(L.LightningDataModule):
                 shuffle=shuffle, seed=self.seed)
             return DataLoader(ds, batch_size=batch_size, sampler=sampler, **common)
         return DataLoader(ds, batch_size=batch_size, shuffle=shuffle, drop_last=False, **common)
+
+    # ----------------------------------------------------------------------------- resuming
+    def state_dict(self) -> dict:
+        """The training order's position, saved in every checkpoint (Lightning calls this).
+
+        `epoch` is the epoch whose batches the training loader is serving and `batches` how many
+        of them the fit loop has trained on when the checkpoint is written (mid-epoch
+        checkpoints: `ModelCheckpoint(every_n_train_steps=...)`).
+        """
+        if self.trainer is None or self.train_sampler is None:
+            return {}
+        progress = self.trainer.fit_loop.epoch_loop.batch_progress.current
+        return {"epoch": int(self.train_sampler.served_epoch), "batches": int(progress.processed),
+                "batches_per_epoch": len(self.train_sampler), "seed": self.seed}
+
+    def load_state_dict(self, state: dict) -> None:
+        """Remember where the checkpoint's run stood; the next train loader starts there."""
+        self._resume = dict(state) if state else None
+
+    def _resume_sampler(self, sampler: SizeBucketBatchSampler) -> None:
+        state, self._resume = self._resume, None
+        if not state:
+            return
+        if state.get("batches_per_epoch") != len(sampler) or state.get("seed") != self.seed:
+            log.warning("the checkpoint's training order (%s) does not fit this run's (%d batches "
+                        "per epoch, seed %d): resuming at the start of epoch %d", state, len(sampler),
+                        self.seed, self.trainer.current_epoch)
+            return
+        epoch, done = int(state["epoch"]), int(state["batches"])
+        if done >= len(sampler):  # saved at the end of an epoch: the next one starts afresh
+            epoch, done = epoch + 1, 0
+        sampler.start_at(epoch, done)
+        if done:
+            log.info("resuming epoch %d at batch %d of %d", epoch, done, len(sampler))
 
     def train_dataloader(self) -> DataLoader:
         return self._loader("train", shuffle=True)

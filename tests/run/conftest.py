@@ -26,7 +26,8 @@ TINY_MODEL = ["model.net.hidden=16", "model.net.heads=2", "model.net.temporal_la
 
 
 def tiny(tmp: Path, cache: Path, overrides=()) -> list[str]:
-    """Overrides that make any experiment run in seconds on 2 CPU cores.
+    """Overrides that make any experiment run in seconds on 2 CPU cores, deterministically
+    (`trainer.deterministic=true`: two runs with one seed give identical metrics on CPU).
 
     The synthetic sizes apply unless another data set is chosen, the network sizes unless the
     constant-velocity baseline is.
@@ -41,6 +42,7 @@ def tiny(tmp: Path, cache: Path, overrides=()) -> list[str]:
     return out + [
         "data.batch_size=16", "data.eval_batch_size=48", "data.preprocess_workers=0",
         "trainer.max_epochs=1", "trainer.enable_model_summary=false", "trainer.log_every_n_steps=1",
+        "trainer.deterministic=true",
         "trainer.enable_progress_bar=false", "logger=csv",
         "print_config=false", f"paths.cache_dir={cache}", f"paths.log_dir={tmp}/logs",
     ]

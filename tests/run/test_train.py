@@ -107,19 +107,33 @@ def test_predict_writes_global_frame_predictions(compose_cfg, tmp_path):
 
 
 def test_wandb_logger_writes_an_offline_run(compose_cfg, tmp_path):
-    run(compose_cfg(["logger=wandb", "+trainer.fast_dev_run=true", "callbacks=none"]))
+    # (fast_dev_run would swap the loggers for a dummy)
+    run(compose_cfg(["logger=wandb", "+trainer.limit_train_batches=2", "callbacks=none"]))
     runs = list((tmp_path / "run" / "wandb").glob("offline-run-*"))
     assert len(runs) == 1 and any(runs[0].rglob("*.wandb"))
 
 
-def test_two_job_multirun_writes_one_directory_per_job(tmp_path, cache_dir):
-    args = ["-m", "seed=1,2", *tiny(tmp_path, cache_dir), f"hydra.sweep.dir={tmp_path}/multi"]
+def test_two_job_multirun_writes_one_directory_per_job_and_tables_read_it(tmp_path, cache_dir):
+    """Two table rows in one sweep, run in parallel by the joblib launcher, then tables.py."""
+    import subprocess
+    import sys
+
+    args = ["-m", "+experiment=ablation_tsam,ablation_filter", "seed=1", "hydra/launcher=joblib",
+            "hydra.launcher.n_jobs=2", *tiny(tmp_path, cache_dir), f"hydra.sweep.dir={tmp_path}/multi"]
     run_cli(args, cwd=tmp_path)
     jobs = sorted(p for p in (tmp_path / "multi").iterdir() if p.is_dir())
     assert len(jobs) == 2
-    seeds = sorted(metrics(j)["seed"] for j in jobs)
-    assert seeds == [1, 2]
+    assert sorted(metrics(j)["run_name"] for j in jobs) == ["ablation_filter", "ablation_tsam"]
     assert all("val/minFDE_6" in metrics(j)["val"] for j in jobs)
+    tables = Path(__file__).resolve().parents[2] / "experiments" / "tables.py"
+    results = tmp_path / "RESULTS.md"
+    proc = subprocess.run([sys.executable, str(tables), str(tmp_path / "multi"), "--results-md",
+                           str(results)], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    for row in ("w/o frequency filter", "w/o TSAM"):
+        assert row in proc.stdout
+    text = results.read_text()
+    assert "ablation_tsam" in text and "synthetic" in text.lower()
 
 
 def test_ddp_on_cpu_with_two_processes(tmp_path, cache_dir):
@@ -136,3 +150,26 @@ def test_optuna_sweep_of_two_trials(tmp_path, cache_dir):
             f"hydra.sweep.dir={tmp_path}/optuna", "model.net.hidden=16"]
     run_cli(args, cwd=tmp_path, timeout=600)
     assert (tmp_path / "optuna" / "optimization_results.yaml").exists()
+
+
+def test_plot_task_writes_scene_pngs(compose_cfg, tmp_path):
+    run(compose_cfg(["+experiment=baseline_cv", "task=plot", "plot.num_scenes=4"]))
+    plots = sorted((tmp_path / "run" / "plots").glob("*.png"))
+    assert len(plots) == 5 and all(p.stat().st_size > 2_000 for p in plots)
+
+
+def test_training_run_writes_learning_curves_and_validation_plots(compose_cfg, tmp_path):
+    run(compose_cfg(["trainer.max_epochs=2"]))
+    plots = tmp_path / "run" / "plots"
+    assert (plots / "learning_curves.png").stat().st_size > 5_000
+    assert (plots / "val_epoch_000.png").exists() and (plots / "val_epoch_001.png").exists()
+
+
+def test_eval_under_corruption_changes_inputs_not_the_ground_truth(compose_cfg, tmp_path):
+    run(compose_cfg(["+experiment=baseline_cv", "task=eval"], output=tmp_path / "clean"))
+    run(compose_cfg(["+experiment=baseline_cv", "task=eval", "eval.corruption.outlier_rate=0.2",
+                     "eval.corruption.noise_std=0.3"], output=tmp_path / "noisy"))
+    clean, noisy = metrics(tmp_path / "clean"), metrics(tmp_path / "noisy")
+    assert noisy["corruption"]["outlier_rate"] == 0.2
+    # constant velocity reads the last displacement: noise hurts it
+    assert noisy["val"]["val/minADE_6"] > clean["val"]["val/minADE_6"]

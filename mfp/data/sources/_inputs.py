@@ -28,6 +28,26 @@ import numpy as np
 log = logging.getLogger(__name__)
 
 ON_ERROR = ("raise", "skip")
+FIX_OR_SKIP = ("Fix or remove the file, or set data.source.on_error=skip to leave such inputs out "
+               "(they are listed in the skip report)")
+MAX_ABS_COORD = 1e7
+"""Largest |x| or |y| (metres) a reader accepts: far beyond any city or UTM map frame (the real
+data sets stay below 1e4 in their map frames), and small enough that differences and squares
+stay finite in float32."""
+
+
+def check_coordinates(path, values: np.ndarray, fields: Sequence[str], fix: str,
+                      row_of=lambda r: r + 1) -> None:
+    """Raise `InputError` naming the row and field of the first coordinate that is not finite or
+    beyond `MAX_ABS_COORD`. values: [R, len(fields)]; row_of maps an array row to the file's."""
+    values = np.asarray(values, np.float64)
+    with np.errstate(invalid="ignore"):
+        bad = ~(np.abs(values) <= MAX_ABS_COORD)
+    if bad.any():
+        r, c = (int(v) for v in np.argwhere(bad)[0])
+        v = values[r, c]
+        why = "is not finite" if not np.isfinite(v) else f"is beyond ±{MAX_ABS_COORD:g} m"
+        raise InputError(path, f"holds {v!r}, which {why}", fix, row=row_of(r), field=fields[c])
 
 
 class InputError(ValueError):
@@ -82,9 +102,19 @@ class SkipRecorder:
         self.skipped: list[dict] = []
 
     def run(self, path, fn: Callable[[], list]) -> list:
-        """fn() for one input; under `skip` an `InputError` becomes a recorded skip."""
+        """fn() for one input; under `skip` an `InputError` becomes a recorded skip.
+
+        Every scene is validated here, so a value that slipped through a reader's checks (say,
+        one that overflows float32) is this file's `InputError`, never a scene holding NaN.
+        """
         try:
-            return fn()
+            scenes = fn()
+            for scene in scenes:
+                try:
+                    scene.validate()
+                except ValueError as err:  # SceneValidationError
+                    raise InputError(path, f"gives an invalid scene ({err})", FIX_OR_SKIP) from err
+            return scenes
         except InputError as err:
             if self.on_error == "raise":
                 raise

@@ -42,6 +42,7 @@ from mfp.data.batch import AGENT_TYPES, Scene
 from mfp.data.sources._inputs import (
     InputError,
     SkipReporting,
+    check_coordinates,
     check_on_error,
     chunks,
     find_csv_folder,
@@ -148,6 +149,7 @@ def read_sequence(path: str | os.PathLike) -> Av1Sequence:
             raise ValueError("non-finite")
     except (ValueError, KeyError):
         raise _slow_scan(path, body.split(b"\n")[:n_lines], header, cols) from None
+    check_coordinates(path, xy, ("X", "Y"), _fix_for(path), row_of=lambda r: r + 2)
     id_column = tok[cols["TRACK_ID"]::ncol]
     ids = {t: i for i, t in enumerate(dict.fromkeys(id_column))}  # codes by first appearance
     track = np.array(list(map(ids.__getitem__, id_column)))

@@ -18,6 +18,7 @@ Choices the issue left open and how we resolved them:
 
 from __future__ import annotations
 
+import math
 import os
 from pathlib import Path
 
@@ -27,6 +28,7 @@ from mfp.data.batch import AGENT_TYPES, Scene
 from mfp.data.sources._inputs import (
     InputError,
     SkipReporting,
+    check_coordinates,
     check_on_error,
     chunks,
     select_neighbours,
@@ -42,6 +44,12 @@ TYPE_MAP = {"vehicle": _T["vehicle"], "bus": _T["vehicle"], "pedestrian": _T["pe
             "riderless_bicycle": _T["cyclist"]}
 AV_TRACK = "AV"
 READER_VERSION = 1
+
+
+def _is_number(t) -> bool:
+    import pyarrow as pa
+
+    return pa.types.is_floating(t) or pa.types.is_integer(t)
 
 
 def _fix(path) -> str:
@@ -66,7 +74,16 @@ def read_scenario(path: str | os.PathLike, timing: Timing, labeled: bool, radius
             raise InputError(path, "is missing", f"An AV2 scenario parquet has the columns "
                              f"{', '.join(COLUMNS)} (and more); is data.root pointing at Argoverse 2 "
                              "motion forecasting data?", field=name)
-    table = pq.read_table(path, columns=list(COLUMNS))
+    kinds = {"timestep": pa.types.is_integer, "position_x": _is_number,
+             "position_y": _is_number, "heading": _is_number}
+    for name, ok in kinds.items():
+        if not ok(schema.field(name).type):
+            raise InputError(path, f"has type {schema.field(name).type}, expected a number",
+                             _fix(path), field=name)
+    try:
+        table = pq.read_table(path, columns=list(COLUMNS))
+    except (OSError, pa.ArrowException) as err:  # a footer that reads but a damaged body
+        raise InputError(path, f"is not a readable parquet file ({err})", _fix(path)) from err
     if table.num_rows == 0:
         raise InputError(path, "has no rows", _fix(path))
     for name in ("timestep", "position_x", "position_y", "track_id"):
@@ -81,6 +98,7 @@ def read_scenario(path: str | os.PathLike, timing: Timing, labeled: bool, radius
     if bad.any():
         raise InputError(path, f"is not finite in row {int(np.flatnonzero(bad)[0])}", _fix(path),
                          field="position_x/position_y")
+    check_coordinates(path, xy, ("position_x", "position_y"), _fix(path), row_of=lambda r: r)
     if (step < 0).any():
         raise InputError(path, f"is negative in row {int(np.flatnonzero(step < 0)[0])}", _fix(path),
                          field="timestep")
@@ -88,10 +106,12 @@ def read_scenario(path: str | os.PathLike, timing: Timing, labeled: bool, radius
     track = enc.indices.to_numpy().astype(np.int64)
     names = enc.dictionary.to_pylist()
     n = len(names)
-    key = track * (int(step.max()) + 1) + step
-    if np.bincount(key).max() > 1:
-        order = np.argsort(key, kind="stable")
-        r = int(order[np.flatnonzero(key[order][1:] == key[order][:-1])[0] + 1])
+    # duplicates by sorting, not bincount: a timestep of 10**15 must not allocate petabytes
+    key = np.stack([track, step], -1)
+    order = np.lexsort((step, track))
+    dup = np.flatnonzero((key[order][1:] == key[order][:-1]).all(-1))
+    if len(dup):
+        r = int(order[dup[0] + 1])
         raise InputError(path, f"repeats timestep {int(step[r])} for track {names[track[r]]!r} "
                          f"(row {r})", _fix(path), field="timestep")
     focal_ids = pc.unique(table.column("focal_track_id")).to_pylist()
@@ -118,7 +138,8 @@ def read_scenario(path: str | os.PathLike, timing: Timing, labeled: bool, radius
                          "List unlabelled splits in data.source.unlabeled_splits; otherwise "
                          + _fix(path), field="timestep")
     cur = np.flatnonzero((track == focal) & (step == t_h - 1))[0]
-    fallback = float(table.column("heading")[int(cur)].as_py())
+    fallback = table.column("heading")[int(cur)].as_py()
+    fallback = float(fallback) if fallback is not None else math.nan
     nb = select_neighbours(pos[:, t_h - 1], valid[:, t_h - 1], focal, radius, max_neighbors)
     order = np.concatenate([[focal], nb])
     scenario = table.column("scenario_id")[0].as_py()

@@ -28,7 +28,12 @@ from pathlib import Path
 import numpy as np
 
 from mfp.data.batch import AGENT_TYPES, Scene
-from mfp.data.sources._inputs import InputError, SkipReporting, check_on_error
+from mfp.data.sources._inputs import (
+    InputError,
+    SkipReporting,
+    check_coordinates,
+    check_on_error,
+)
 from mfp.data.sources.base import SceneSource, Timing, file_list_fingerprint
 from mfp.data.tracks import scenes_from_tracks
 
@@ -50,7 +55,7 @@ def read_tracks(path: str | os.PathLike):
         if not Path(path).read_bytes().strip():
             raise InputError(path, "is empty", _fix(path))
         raw = np.loadtxt(path, ndmin=2)
-    except ValueError as err:  # loadtxt names the line: keep its words
+    except (ValueError, UnicodeError) as err:  # loadtxt names the line: keep its words
         raise InputError(path, f"has a row that is not 4 numbers ({err})", _fix(path)) from err
     except OSError as err:
         raise InputError(path, f"cannot be read ({err})", "Check data.root and data.fold") from err
@@ -64,6 +69,7 @@ def read_tracks(path: str | os.PathLike):
         r = int(np.flatnonzero(bad)[0])
         col = ("frame", "ped_id", "x", "y")[int(np.flatnonzero(~np.isfinite(raw[r]))[0])]
         raise InputError(path, f"holds {raw[r].tolist()}", _fix(path), row=r + 1, field=col)
+    check_coordinates(path, raw[:, 2:4], ("x", "y"), _fix(path))
     frames, f_idx = np.unique(raw[:, 0], return_inverse=True)
     peds, p_idx = np.unique(raw[:, 1], return_inverse=True)
     key = p_idx * len(frames) + f_idx
@@ -92,6 +98,8 @@ def window_scenes(path: str, tracks, windows: range, timing: Timing, min_ped: in
     stem = Path(path).stem
     scenes: list[Scene] = []
     for w in windows:
+        if w + seq > len(frames):  # a file shorter than one window (or a planned window past
+            continue               # its end, when a malformed first column misled the plan)
         win = present[:, w:w + seq]
         full = np.flatnonzero(win.all(1))
         if len(full) <= min_ped:

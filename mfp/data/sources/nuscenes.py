@@ -38,7 +38,13 @@ from pathlib import Path
 import numpy as np
 
 from mfp.data.batch import AGENT_TYPES, Scene
-from mfp.data.sources._inputs import InputError, SkipReporting, check_on_error, chunks
+from mfp.data.sources._inputs import (
+    MAX_ABS_COORD,
+    InputError,
+    SkipReporting,
+    check_on_error,
+    chunks,
+)
 from mfp.data.sources.base import SceneSource, Timing, file_list_fingerprint
 from mfp.data.tracks import scenes_from_tracks
 
@@ -71,6 +77,7 @@ class NuScenesTables:
     def __init__(self, table_dir: Path):
         self.dir = table_dir
         raw = {name: self._load(name) for name in TABLES}
+        self._check_records(raw)
         try:
             self.sample = {r["token"]: r for r in raw["sample"]}
             self.category = {r["token"]: r["name"] for r in raw["category"]}
@@ -81,10 +88,42 @@ class NuScenesTables:
             for r in raw["sample_annotation"]:
                 self.ann[(r["instance_token"], r["sample_token"])] = r
                 self.by_sample.setdefault(r["sample_token"], []).append(r)
-        except KeyError as err:
+        except (KeyError, TypeError) as err:
             raise InputError(table_dir, f"a record lacks the key {err} (or refers to a token that "
                              "is not in its table)", "The tables must follow the nuScenes v1.0 "
                              "schema; re-extract the data set", field=str(err)) from err
+
+    # the fields the reader uses, per table: (key, check, what it must be)
+    _TOKEN = (lambda v: isinstance(v, str), "a string token")
+    _LINK = (lambda v: isinstance(v, str), "a string token ('' for none)")
+    _SCHEMA = {
+        "sample": {"token": _TOKEN, "prev": _LINK, "next": _LINK},
+        "category": {"token": _TOKEN, "name": (lambda v: isinstance(v, str), "a string")},
+        "instance": {"token": _TOKEN, "category_token": _TOKEN},
+        "sample_annotation": {
+            "instance_token": _TOKEN, "sample_token": _TOKEN,
+            "translation": (lambda v: _numbers(v, 2), f"a list of at least 2 finite numbers "
+                            f"within ±{MAX_ABS_COORD:g} m"),
+            "rotation": (lambda v: _numbers(v, 4, exact=True, limit=1e3),
+                         "a quaternion [w, x, y, z] of 4 finite numbers")},
+    }
+
+    def _check_records(self, raw: dict[str, list]) -> None:
+        """Every record the reader touches has its fields with the right types and finite
+        values; otherwise an `InputError` naming the table file, the record and the field."""
+        for table, fields in self._SCHEMA.items():
+            path = self.dir / f"{table}.json"
+            for i, r in enumerate(raw[table]):
+                if not isinstance(r, dict):
+                    raise InputError(path, f"record {i} is a {type(r).__name__}, not an object",
+                                     "Re-extract the table")
+                for key, (ok, what) in fields.items():
+                    if key not in r:
+                        raise InputError(path, f"record {i} lacks the key", "Re-extract the table "
+                                         "(nuScenes v1.0 schema)", field=key)
+                    if not ok(r[key]):
+                        raise InputError(path, f"record {i} holds {str(r[key])[:60]!r}, expected "
+                                         f"{what}", "Re-extract the table", field=key)
 
     def _load(self, name: str) -> list[dict]:
         path = self.dir / f"{name}.json"
@@ -101,6 +140,14 @@ class NuScenesTables:
             raise InputError(path, f"holds a {type(table).__name__}, expected a list of records",
                              "Re-extract the table")
         return table
+
+
+def _numbers(v, n: int, exact: bool = False, limit: float = MAX_ABS_COORD) -> bool:
+    """v is a list of (at least, or exactly) n finite numbers within ±limit."""
+    if not isinstance(v, list) or len(v) < n or (exact and len(v) != n):
+        return False
+    return all(isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+               and abs(x) <= limit for x in v[:n])
 
 
 _TABLE_CACHE: dict[tuple, NuScenesTables] = {}
@@ -133,12 +180,17 @@ def token_scene(db: NuScenesTables, token: str, timing: Timing, neighbor_categor
     t_h, t_f = timing.t_hist, timing.t_fut
     grid: list[str | None] = [None] * (t_h + t_f)
     grid[t_h - 1] = sample
+    def linked(token: str, key: str) -> str | None:
+        link = db.sample[token][key]
+        if link and link not in db.sample:
+            raise InputError(db.dir / "sample.json", f"sample {token!r} links to {link!r}, which is "
+                             "not in the table", "Re-extract the table", field=key)
+        return link or None
+
     for k in range(t_h - 2, -1, -1):
-        prev = db.sample[grid[k + 1]]["prev"] if grid[k + 1] else ""
-        grid[k] = prev or None
+        grid[k] = linked(grid[k + 1], "prev") if grid[k + 1] else None
     for k in range(t_h, t_h + t_f):
-        nxt = db.sample[grid[k - 1]]["next"] if grid[k - 1] else ""
-        grid[k] = nxt or None
+        grid[k] = linked(grid[k - 1], "next") if grid[k - 1] else None
     current = db.ann[(instance, sample)]
     others = [r for r in db.by_sample[sample] if r["instance_token"] != instance
               and db.instance_category.get(r["instance_token"], "").startswith(neighbor_categories)]

@@ -23,7 +23,7 @@ def shared(*parts: str) -> Path:
 
 def datamodule_from_config(name: str, cache_dir: Path, **data_overrides):
     """Instantiate conf/data/<name>.yaml as run.py does, with a temporary cache directory."""
-    cfg = OmegaConf.merge({"paths": {"cache_dir": str(cache_dir)}},
+    cfg = OmegaConf.merge({"paths": {"cache_dir": str(cache_dir)}, "seed": 0},
                           {"data": OmegaConf.load(CONF / f"{name}.yaml")},
                           {"data": data_overrides})
     return hydra.utils.instantiate(cfg.data, progress=False, _recursive_=True)

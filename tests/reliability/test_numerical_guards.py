@@ -1,0 +1,117 @@
+"""Item 5: non-finite losses or gradients stop training naming the scenes (or are skipped,
+counted and logged with trainer.skip_nonfinite=true); extreme but valid inputs give finite
+predictions."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+import mfp.run
+from mfp.data.batch import Scene, collate_scenes
+from mfp.lit import NonFiniteLossError
+from mfp.model.network import MFPNet
+from mfp.run import run
+
+
+def _nan_grad(w: torch.Tensor) -> torch.Tensor:
+    """0 in the forward pass, NaN in `w`'s gradient (a finite loss whose backward overflows)."""
+    class NanGrad(torch.autograd.Function):
+        @staticmethod
+        def forward(ctx, x):
+            ctx.shape = x.shape
+            return x.new_zeros(())
+
+        @staticmethod
+        def backward(ctx, g):
+            return torch.full(ctx.shape, float("nan"))
+
+    return NanGrad.apply(w)
+
+
+def poison_a_scene(monkeypatch, mode: str) -> dict:
+    """Batches holding one training scene give a NaN loss ("loss") or NaN gradients ("grad").
+    Returns {"id": that scene's id} once the run has built its module."""
+    poisoned: dict = {}
+    real_build_module = mfp.run.build_module
+
+    def build_module(cfg, datamodule, net):
+        module = real_build_module(cfg, datamodule, net)
+        poisoned["id"] = datamodule.datasets["train"].arrays["scene_id"][5].decode()
+        real_losses = module._losses
+
+        def losses(batch, out):
+            values = real_losses(batch, out)
+            if poisoned["id"] in batch.scene_id and module.training:
+                if mode == "loss":
+                    return {**values, "loss": values["loss"] * float("nan")}
+                w = next(p for p in module.net.parameters() if p.requires_grad)
+                return {**values, "loss": values["loss"] + _nan_grad(w)}
+            return values
+
+        module._losses = losses
+        return module
+
+    monkeypatch.setattr(mfp.run, "build_module", build_module)
+    return poisoned
+
+
+@pytest.mark.parametrize("mode", ["loss", "grad"])
+def test_nonfinite_stops_training_naming_the_scene(compose_cfg, tmp_path, monkeypatch, mode):
+    poisoned = poison_a_scene(monkeypatch, mode)
+    with pytest.raises(NonFiniteLossError) as err:
+        run(compose_cfg(["callbacks=none"]))
+    assert "scenes: " in str(err.value) and poisoned["id"] in str(err.value)
+    assert ("gradients" in str(err.value)) == (mode == "grad")
+    m = json.loads((tmp_path / "run" / "metrics.json").read_text())
+    assert m["status"] == "failed" and "NonFiniteLossError" in m["error"]
+
+
+@pytest.mark.parametrize("mode", ["loss", "grad"])
+def test_nonfinite_steps_are_skipped_counted_and_logged(compose_cfg, tmp_path, monkeypatch, mode):
+    poison_a_scene(monkeypatch, mode)
+    run(compose_cfg(["callbacks=none", "trainer.skip_nonfinite=true"]))
+    m = json.loads((tmp_path / "run" / "metrics.json").read_text())
+    assert m["status"] == "ok" and m["skipped_nonfinite_steps"] == 1  # its one batch
+    assert np.isfinite(m["val"]["val/minFDE_6"])
+    logged = (tmp_path / "run" / "csv" / "metrics.csv").read_text()
+    assert "train/skipped_steps" in logged
+
+
+def extreme_scene(num_agents: int, far: float, stationary: bool, t_h=20, t_f=30, seed=0) -> Scene:
+    rng = np.random.default_rng(seed)
+    steps = np.arange(-t_h + 1, t_f + 1)[None, :, None] * 0.1
+    start = rng.normal(scale=far, size=(num_agents, 1, 2))
+    start[0] = 0.0
+    vel = rng.normal(scale=10.0, size=(num_agents, 1, 2))
+    if stationary:
+        vel[0] = 0.0
+    xy = start + vel * steps
+    vxy = np.broadcast_to(vel, (num_agents, t_h, 2))
+    hist = np.concatenate([xy[:, :t_h], vxy], -1).astype(np.float32)
+    return Scene(hist=hist, hist_mask=np.ones((num_agents, t_h), bool),
+                 agent_type=rng.integers(0, 5, num_agents), origin=np.zeros(2), heading=0.0,
+                 scene_id=f"extreme-{num_agents}-{far}", fut=xy[:, t_h:].astype(np.float32),
+                 fut_mask=np.ones((num_agents, t_f), bool)).validate()
+
+
+@pytest.mark.parametrize("train_mode", [False, True])
+def test_extreme_but_valid_inputs_give_finite_predictions(train_mode):
+    torch.manual_seed(0)
+    net = MFPNet(t_h=20, t_f=30, num_modes=6, hidden=16, heads=2, temporal_layers=1,
+                 social_layers=1, mode_layers=1).train(train_mode)
+    batch = collate_scenes([
+        extreme_scene(3, far=5000.0, stationary=False),   # neighbours 5 km away
+        extreme_scene(300, far=30.0, stationary=False),   # a crowd of 300 agents
+        extreme_scene(2, far=10.0, stationary=True),      # a target that does not move
+        extreme_scene(1, far=0.0, stationary=True),       # alone and stationary
+    ])
+    out = net(batch)
+    for key in ("traj", "logits"):
+        assert torch.isfinite(out[key]).all(), key
+    if train_mode:  # and the gradients of a loss on them are finite too
+        (out["traj"].square().mean() + out["logits"].square().mean()).backward()
+        assert all(torch.isfinite(p.grad).all() for p in net.parameters() if p.grad is not None)

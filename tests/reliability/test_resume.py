@@ -1,0 +1,127 @@
+"""Item 2 of the reliability issue: a training run killed with SIGKILL resumes with
+`ckpt_path=last` and ends bit-identical (CPU) to a run that was never interrupted; damaged or
+foreign checkpoints are refused saying what does not match."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+
+from mfp.callbacks import CheckpointMismatchError
+from mfp.run import run
+
+from .conftest import kill_when, spawn, tiny
+
+# 320 training scenes / batch 16 = 20 steps per epoch: long enough to be killed inside
+LONGER = ["data.source.num_scenes.train=320", "trainer.max_epochs=3"]
+STEPS = ["callbacks.step_checkpoint.every_n_train_steps=3"]
+
+
+def metrics(d: Path) -> dict:
+    return json.loads((d / "metrics.json").read_text())
+
+
+def weights(d: Path) -> dict:
+    return torch.load(d / "checkpoints" / "last.ckpt", map_location="cpu",
+                      weights_only=True)["state_dict"]
+
+
+def comparable(d: Path) -> dict:
+    """metrics.json without what legitimately differs between two runs: times and the run's own
+    directory inside paths."""
+    m = json.loads((d / "metrics.json").read_text().replace(str(d), "<run dir>"))
+    return {k: v for k, v in m.items() if not k.endswith("_time_s")}
+
+
+def killed_run(tmp_path, cache_dir, name, extra, ready, delay) -> tuple[Path, bool]:
+    out = tmp_path / name
+    argv = ["-m", "mfp.run", *tiny(tmp_path, cache_dir, extra), *extra, f"hydra.run.dir={out}"]
+    proc = spawn(argv, tmp_path)
+    return out, kill_when(proc, lambda: ready(out), delay)
+
+
+def assert_same_run(resumed: Path, reference: Path) -> None:
+    a, b = comparable(resumed), comparable(reference)
+    assert a["status"] == "ok" and a == b, (a, b)
+    wa, wb = weights(resumed), weights(reference)
+    assert wa.keys() == wb.keys()
+    assert all(torch.equal(wa[k], wb[k]) for k in wa), "the weights differ bit-wise"
+
+
+def test_killed_mid_epoch_resumes_bit_identically(compose_cfg, tmp_path, cache_dir, fault_rng):
+    """One random SIGKILL after a step checkpoint (default suite; the slow test does more)."""
+    extra = ["data.source.num_scenes.train=192", "trainer.max_epochs=2", *STEPS]
+    reference = tmp_path / "reference"
+    run(compose_cfg(extra, output=reference))
+    for attempt in range(4):
+        delay = fault_rng.uniform(0.0, 0.6) / (attempt + 1)
+        out, killed = killed_run(tmp_path, cache_dir, f"mid{attempt}", extra,
+                                 lambda o: (o / "checkpoints" / "last.ckpt").exists(), delay)
+        if killed:
+            break
+    assert killed, "every run finished before it could be killed"
+    run(compose_cfg(extra + ["ckpt_path=last"], output=out))
+    assert_same_run(out, reference)
+
+
+def test_same_seed_same_metrics(compose_cfg, tmp_path):
+    """Item 3: two runs with one seed and config give the same metrics.json (trainer.deterministic
+    is on in the tests' tiny settings)."""
+    run(compose_cfg(["callbacks=none"], output=tmp_path / "a"))
+    run(compose_cfg(["callbacks=none"], output=tmp_path / "b"))
+    a, b = comparable(tmp_path / "a"), comparable(tmp_path / "b")
+    assert a == b and a["val"]
+
+
+def test_mismatched_or_damaged_checkpoints_are_refused_saying_why(compose_cfg, tmp_path):
+    out = tmp_path / "run"
+    run(compose_cfg([], output=out))
+    # another model: the weights that do not fit and the settings that differ are named
+    with pytest.raises(CheckpointMismatchError) as err:
+        run(compose_cfg([f"ckpt_path={out / 'checkpoints' / 'last.ckpt'}", "trainer.max_epochs=2",
+                         "model.net.hidden=32"], output=tmp_path / "other"))
+    msg = str(err.value)
+    assert "does not fit this model" in msg and "differ in shape" in msg
+    assert "model.net.hidden: 16 in the checkpoint, 32 now" in msg
+    # a checkpoint cut short (a full disk, a copy that died): refused, the file named
+    last = out / "checkpoints" / "last.ckpt"
+    last.write_bytes(last.read_bytes()[: last.stat().st_size // 2])
+    with pytest.raises(CheckpointMismatchError, match="cannot read checkpoint .*last.ckpt"):
+        run(compose_cfg(["ckpt_path=last", "trainer.max_epochs=2"], output=out))
+
+
+@pytest.mark.slow
+def test_killed_runs_resume_bit_identically(compose_cfg, tmp_path, cache_dir, fault_rng):
+    reference = tmp_path / "reference"
+    run(compose_cfg(LONGER + STEPS, output=reference))
+    ckpts = reference / "checkpoints"
+    assert (ckpts / "last.ckpt").exists()
+
+    # 1. killed at a random point after the first epoch boundary (the epoch-0 checkpoint)
+    for attempt in range(4):
+        delay = fault_rng.uniform(0.0, 1.5) / (attempt + 1)
+        out, killed = killed_run(tmp_path, cache_dir, f"epoch{attempt}", LONGER + STEPS,
+                                 lambda o: (o / "checkpoints" / "epoch_000.ckpt").exists(), delay)
+        if killed:
+            break
+    assert killed, "every run finished before it could be killed"
+    assert not (out / "metrics.json").exists()
+    run(compose_cfg(LONGER + STEPS + ["ckpt_path=last"], output=out))
+    assert_same_run(out, reference)
+
+    # 2. killed mid-epoch, after a step checkpoint of the first epoch: the sampler skips the
+    #    batches the killed run trained on, every RNG stream continues where it stood
+    for attempt in range(4):
+        delay = fault_rng.uniform(0.0, 0.4) / (attempt + 1)
+        out, killed = killed_run(tmp_path, cache_dir, f"mid{attempt}", LONGER + STEPS,
+                                 lambda o: (o / "checkpoints" / "last.ckpt").exists(), delay)
+        if killed:
+            break
+    assert killed, "every run finished before it could be killed"
+    saved = torch.load(out / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=True)
+    assert "rng_states" in saved and "TrajectoryDataModule" in saved
+    run(compose_cfg(LONGER + STEPS + ["ckpt_path=last"], output=out))
+    assert_same_run(out, reference)

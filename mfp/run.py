@@ -341,18 +341,50 @@ def _evaluate(trainer, module, datamodule, ckpt) -> dict:
     return out
 
 
+SUBMISSION_FILES = {  # source name -> (writer in mfp.data.writers, file name)
+    "argoverse": ("write_argoverse_h5", "submission.h5"),
+    "nuscenes": ("write_nuscenes_json", "submission.json"),
+    "av2": ("write_av2_parquet", "submission.parquet"),
+}
+
+
+def _gather(trainer, ids: list, traj: np.ndarray, probs: np.ndarray):
+    """All ranks' predictions on every rank (DDP); one rank's own otherwise."""
+    if trainer.world_size <= 1 or not torch.distributed.is_initialized():
+        return ids, traj, probs
+    parts = [None] * trainer.world_size
+    torch.distributed.all_gather_object(parts, (ids, traj, probs))
+    seen, out_ids, out_traj, out_probs = set(), [], [], []
+    for p_ids, p_traj, p_probs in parts:  # a DistributedSampler may repeat scenes to even out
+        for i, sid in enumerate(p_ids):
+            if sid not in seen:
+                seen.add(sid)
+                out_ids.append(sid)
+                out_traj.append(p_traj[i])
+                out_probs.append(p_probs[i])
+    return out_ids, np.stack(out_traj), np.stack(out_probs)
+
+
 def _predict(trainer, module, datamodule, ckpt, out: Path) -> dict:
+    """Global-frame predictions of the predict split, and the data set's submission file."""
     kw = {"ckpt_path": ckpt} if ckpt else {}
     batches = trainer.predict(module, datamodule=datamodule, **kw)
     ids = [s for b in batches for s in b["scene_id"]]
     traj = torch.cat([b["traj"] for b in batches]).numpy()
     probs = torch.cat([b["probs"] for b in batches]).numpy()
+    ids, traj, probs = _gather(trainer, ids, traj, probs)
+    result = {"num_predictions": len(ids)}
+    if not trainer.is_global_zero:
+        return result
     path = out / "predictions.npz"
     np.savez(path, scene_id=np.array(ids), traj=traj, probs=probs)
-    result = {"predictions": str(path), "num_predictions": len(ids)}
-    writer = getattr(datamodule.source, "submission_writer", None)
-    if writer is not None:
-        result["submission"] = str(writer(out, ids, traj, probs))
+    result["predictions"] = str(path)
+    name = getattr(datamodule.source, "name", "")
+    if name in SUBMISSION_FILES:
+        from mfp.data import writers
+
+        fn, filename = SUBMISSION_FILES[name]
+        result["submission"] = str(getattr(writers, fn)(out / filename, ids, traj, probs))
     return result
 
 

@@ -24,8 +24,6 @@ saying why.
 
 from __future__ import annotations
 
-import contextlib
-import fcntl
 import hashlib
 import json
 import logging
@@ -40,6 +38,7 @@ import numpy as np
 import torch
 
 from mfp.data.batch import Scene, SceneBatch
+from mfp.data.locks import file_lock
 from mfp.data.sources.base import SceneSource
 
 log = logging.getLogger(__name__)
@@ -71,17 +70,6 @@ def _sha256(path: Path, chunk: int = 1 << 22) -> str:
         while block := f.read(chunk):
             h.update(block)
     return h.hexdigest()
-
-
-@contextlib.contextmanager
-def _file_lock(path: Path):
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with open(path, "a+") as f:
-        fcntl.flock(f, fcntl.LOCK_EX)
-        try:
-            yield
-        finally:
-            fcntl.flock(f, fcntl.LOCK_UN)
 
 
 # ----------------------------------------------------------------------------- packing
@@ -160,7 +148,7 @@ def build_cache(source: SceneSource, split: str, root: str | os.PathLike, num_wo
     `num_workers` > 0 preprocesses work units in that many processes.
     """
     final, key = cache_dir(root, source, split)
-    with _file_lock(final.with_name(final.name + ".lock")):
+    with file_lock(final.with_name(final.name + ".lock")):
         _remove_leftovers(final)
         problem = check_cache(final, key, verify=verify)
         if problem is None:
@@ -309,6 +297,12 @@ def _assemble(work: Path, shards: list[str], final: Path, key: str, source, spli
         "files": files,
         "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
     }
+    # Inputs a reader skipped (data.on_error=skip): listed with their reasons so nothing is
+    # dropped silently; `skip_report` also logs a one-line summary at the end of the build.
+    report = getattr(source, "skip_report", None)
+    if callable(report):
+        skipped = report(split)
+        manifest["skipped"] = {"count": len(skipped), "files": skipped}
     with open(tmp / "manifest.json", "w") as f:
         json.dump(manifest, f, indent=1, default=str)
         f.flush()

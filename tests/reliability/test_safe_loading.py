@@ -23,6 +23,8 @@ RULES = {
     "joblib.load": None, "marshal.loads": None, "yaml.unsafe_load": None,
     "pd.read_pickle": None, "pandas.read_pickle": None, "shelve.open": None,
 }
+
+
 def dotted(node: ast.AST) -> str:
     if isinstance(node, ast.Name):
         return node.id

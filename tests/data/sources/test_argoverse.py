@@ -199,6 +199,10 @@ def test_skip_mode_counts_and_reports_every_malformed_file(tmp_path, caplog):
     path = build_cache(src, "train", tmp_path / "cache", num_workers=2, progress=False)
     manifest = json.loads((path / "manifest.json").read_text())
     assert manifest["num_scenes"] == 2
+    # the manifest lists every skipped file with its reason
+    assert manifest["skipped"]["count"] == len(MALFORMED)
+    assert {Path(r["file"]).stem for r in manifest["skipped"]["files"]} == {
+        str(100 + i) for i in range(len(MALFORMED))}
     report = src.skip_report("train")
     assert len(report) == len(MALFORMED)
     assert {Path(r["file"]).stem for r in report} == {str(100 + i) for i in range(len(MALFORMED))}

@@ -70,6 +70,8 @@ class MFPNetSchema:
     dropout: float = 0.1
     in_features: int = 4
     num_agent_types: int = 5
+    cv_anchor: bool = True
+    cv_window: int = 5
 
 
 @dataclass

@@ -8,4 +8,5 @@ _target_: mfp.lit.TrajectoryLitModule
 net:
   _target_: mfp.model.baselines.ConstantVelocity
   spread: 0.0
+  window: 5             # mean velocity of the last 5 observed steps (the usual Argoverse CV baseline)
 group_metrics: true

@@ -5,9 +5,11 @@ target-centric frame (the target sits at the origin at t = 0), `vel[k, i] = s_k 
 modes get equal logits (uniform probabilities).
 
 Open choices resolved:
-- v is the target's velocity feature (`hist[..., 2:4]`, metres per second) at the current step;
-  with position-only histories (F = 2) it is the last displacement over `dt`, or zero when the
-  previous step is unobserved.
+- v is the target's velocity feature (`hist[..., 2:4]`, metres per second) averaged over the
+  last `window` observed steps (window = 5 is the mean of the last 5 displacements, the usual
+  Argoverse constant-velocity baseline; window = 1 is the current velocity, which is noisy on
+  real tracks); with position-only histories (F = 2) it is the last displacement over `dt`, or
+  zero when the previous step is unobserved.
 - Modes: `spread = 0` gives K identical copies; `spread > 0` gives K speed scales evenly spaced in
   [1 - spread, 1 + spread] (a cheap multimodal floor for minADE_K / minFDE_K).
 - No trainable parameters; the forward signature and output contract equal `MFPNet`'s.
@@ -24,8 +26,12 @@ from mfp.data.batch import SceneBatch
 class ConstantVelocity(nn.Module):
     """forward(batch: SceneBatch) -> {'traj' [B, K, T_f, 2], 'vel' [B, K, T_f, 2], 'logits' [B, K]}"""
 
-    def __init__(self, t_f: int, num_modes: int = 1, dt: float = 0.1, spread: float = 0.0) -> None:
+    def __init__(self, t_f: int, num_modes: int = 1, dt: float = 0.1, spread: float = 0.0,
+                 window: int = 1) -> None:
         super().__init__()
+        if window < 1:
+            raise ValueError(f"ConstantVelocity window must be >= 1 step, got {window}")
+        self.window = int(window)
         if t_f < 1 or num_modes < 1 or dt <= 0 or not 0.0 <= spread < 1.0:
             raise ValueError(
                 f"ConstantVelocity needs t_f >= 1, num_modes >= 1, dt > 0 and 0 <= spread < 1; "
@@ -42,7 +48,10 @@ class ConstantVelocity(nn.Module):
         """[B, 2] velocity of agent 0 at the current step."""
         hist = batch.hist[:, 0]
         if hist.shape[-1] >= 4:
-            return hist[:, -1, 2:4]
+            w = min(self.window, hist.shape[-2])
+            mask = batch.hist_mask[:, 0, -w:].to(hist.dtype).unsqueeze(-1)  # [B, w, 1]
+            total = (hist[:, -w:, 2:4] * mask).sum(1)
+            return total / mask.sum(1).clamp_min(1.0)
         if hist.shape[-2] < 2:
             return torch.zeros_like(hist[:, -1, :2])
         seen = batch.hist_mask[:, 0, -2].unsqueeze(-1).to(hist.dtype)

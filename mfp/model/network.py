@@ -18,6 +18,11 @@ Every ablation of the paper's Tables 4 and 5 is a constructor value:
                                      Table 5's attention variants
 
 Open choices resolved (beyond those in each part's docstring):
+- The decoder's trajectories are offsets from the target's constant-velocity extrapolation
+  (mean velocity over its last 5 observed steps; `cv_anchor=False` regresses absolute positions,
+  the paper's literal reading). The paper says only "MLPs decode the trajectories"; anchoring
+  is a reparameterisation of that output, not another component: without it, the default
+  training budget (a few CPU minutes) ends before the model matches constant velocity.
 - Agent classes enter as a learnable type embedding added to each agent node before social
   attention (the paper speaks of "heterogeneous agents" but gives no mechanism), and the
   target gets a learnable flag embedding so the social layers can tell it apart from
@@ -71,8 +76,14 @@ class MFPNet(nn.Module):
         ffn_mult: int = 4,
         gate_hidden: int = 16,
         dropout: float = 0.1,
+        cv_anchor: bool = True,
+        cv_window: int = 5,
+        dt: float = 0.1,
     ) -> None:
         super().__init__()
+        self.cv_anchor, self.cv_window = bool(cv_anchor), int(cv_window)
+        self.register_buffer("horizon", dt * torch.arange(1, t_f + 1, dtype=torch.float32),
+                             persistent=False)
         if filter not in FILTERS:
             raise ValueError(f"filter {filter!r} is not one of {FILTERS}")
         for name, value in [("temporal_attention", temporal_attention),
@@ -112,4 +123,14 @@ class MFPNet(nn.Module):
         is_target = (torch.arange(a, device=nodes.device) == 0).to(nodes.dtype).unsqueeze(-1)
         nodes = nodes + self.type_embed(batch.agent_type) + is_target * self.target_embed
         nodes = self.social(nodes, agent_mask)
-        return self.head(self.modes(nodes, agent_mask, anchor=nodes[:, 0]))
+        out = self.head(self.modes(nodes, agent_mask, anchor=nodes[:, 0]))
+        if self.cv_anchor:
+            # The head regresses offsets from the target's constant-velocity extrapolation (mean
+            # velocity of its last cv_window observed steps), so training starts from the
+            # kinematic floor instead of from zero; cv_anchor=False regresses positions directly.
+            w = min(self.cv_window, t_h)
+            m = hist_mask[:, 0, -w:].to(hist.dtype).unsqueeze(-1)
+            v = (hist[:, 0, -w:, 2:4] * m).sum(1) / m.sum(1).clamp_min(1.0)  # [B, 2]
+            out["traj"] = out["traj"] + self.horizon.view(1, 1, -1, 1) * v.view(b, 1, 1, 2)
+            out["vel"] = out["vel"] + v.view(b, 1, 1, 2)
+        return out

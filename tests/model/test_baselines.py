@@ -43,3 +43,20 @@ def test_position_only_histories_use_the_last_displacement(scene) -> None:
 def test_bad_settings_are_rejected() -> None:
     with pytest.raises(ValueError, match="spread"):
         ConstantVelocity(t_f=12, spread=1.5)
+
+
+def test_window_averages_the_last_observed_velocities():
+    from mfp.data.batch import Scene, collate_scenes
+    from mfp.model.baselines import ConstantVelocity
+
+    hist = np.zeros((1, 20, 4), np.float32)
+    hist[0, :, 2] = np.arange(20)  # vx grows by 1 m/s per step
+    mask = np.ones((1, 20), bool)
+    mask[0, -3] = False  # an unobserved step inside the window is left out of the mean
+    scene = Scene(hist=hist, hist_mask=mask, agent_type=np.ones(1, np.int8), origin=np.zeros(2),
+                  heading=0.0, scene_id="w")
+    batch = collate_scenes([scene])
+    v1 = ConstantVelocity(t_f=30, dt=0.1).target_velocity(batch)
+    v5 = ConstantVelocity(t_f=30, dt=0.1, window=5).target_velocity(batch)
+    assert float(v1[0, 0]) == 19.0
+    assert float(v5[0, 0]) == pytest.approx((19 + 18 + 16 + 15) / 4)

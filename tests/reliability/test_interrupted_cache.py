@@ -10,12 +10,12 @@ import pytest
 
 from mfp.data.cache import (
     CacheError,
-    _file_lock,
     build_cache,
     cache_dir,
     check_cache,
     open_cache,
 )
+from mfp.data.locks import file_lock
 from mfp.data.sources.synthetic import SyntheticSource
 
 from .conftest import kill_when, spawn
@@ -73,7 +73,7 @@ def check_killed_build_then_rerun(tmp_path, reference, root, workers, delay):
     work = root / (".build-" + final.name)
     # the killed builder's pool workers may still finish the unit in hand (they inherit the lock,
     # so the rerun waits for them): count the shards once they are gone
-    with _file_lock(final.with_name(final.name + ".lock")):
+    with file_lock(final.with_name(final.name + ".lock")):
         done = {int(p.name[6:12]) for p in work.glob("shard-*.npz")} if work.exists() else set()
     complete = check_cache(final, key) is None
     CountingSource.loaded = []

@@ -12,8 +12,6 @@ Nothing is ever dropped silently: a reader either raises or records the skip.
 
 from __future__ import annotations
 
-import contextlib
-import fcntl
 import hashlib
 import json
 import logging
@@ -24,6 +22,8 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import numpy as np
+
+from mfp.data.locks import file_lock
 
 log = logging.getLogger(__name__)
 
@@ -180,17 +180,6 @@ def is_archive(path: str | os.PathLike) -> bool:
     return Path(path).is_file() and str(path).endswith(ARCHIVE_SUFFIXES)
 
 
-@contextlib.contextmanager
-def _lock(path: Path):
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with open(path, "a+") as f:
-        fcntl.flock(f, fcntl.LOCK_EX)
-        try:
-            yield
-        finally:
-            fcntl.flock(f, fcntl.LOCK_UN)
-
-
 def unpack_once(archive: str | os.PathLike, into: str | os.PathLike, key_param: str) -> Path:
     """Unpack a tar archive once into `into`/<name>-<size>-<mtime>/ and return that folder.
 
@@ -209,7 +198,7 @@ def unpack_once(archive: str | os.PathLike, into: str | os.PathLike, key_param: 
             stem = stem[: -len(suffix)]
             break
     final = Path(into) / f"{stem}-{st.st_size}-{st.st_mtime_ns}"
-    with _lock(final.with_name(final.name + ".lock")):
+    with file_lock(final.with_name(final.name + ".lock")):
         if (final / ".complete").exists():
             return final
         tmp = final.with_name(final.name + f".tmp-{os.getpid()}")

@@ -310,6 +310,9 @@ def _run_task(cfg: DictConfig, task: str, out: Path, result: dict, loggers: list
             raise ValueError("task=predict needs ckpt_path=<checkpoint>")
         result.update(_predict(trainer, module, datamodule, ckpt, out))
     elif task == "plot":
+        if module.trainable and ckpt is None:
+            raise ValueError("task=plot needs ckpt_path=<checkpoint> for a trained model "
+                             "(random weights would be plotted otherwise)")
         result.update(_plot(cfg, module, datamodule, ckpt, out))
     else:
         raise ValueError(f"task={task} is not one of train, eval, predict, plot, bench, export")

@@ -47,7 +47,7 @@ _CYCLIST = AGENT_TYPES.index("cyclist")
 _M = {name: i for i, name in enumerate(MANEUVERS)}
 
 SIM_DT = 0.1  # simulation step (s); coarser presets are subsampled
-WARMUP_S = 2.0  # simulated before the first history step so IDM transients settle
+WARMUP_S = 1.0  # simulated before the first history step so IDM transients settle
 VEHICLE_LENGTH = 4.5
 LEADER_EVERY = 5  # simulation steps between re-derivations of who follows whom
 SLOT = 8.0  # spacing of candidate start positions along a lane (m)
@@ -110,21 +110,33 @@ def _arc_offset(theta0: np.ndarray, kappa: np.ndarray, length: np.ndarray) -> np
     return np.stack([dx, dy], -1)
 
 
-def path_pose(anchor, theta0, kappa, arc_len, s):
+def path_pose(anchor, theta0, kappa, arc_len, s, lateral=None):
     """Position [..., 2] and heading [...] at arc length `s` on a straight-arc-straight path.
 
     The arc starts at `anchor` (s = 0) with heading `theta0`, has curvature `kappa` and length
     `arc_len`; before it (s < 0) and after it the path is straight. Parameters broadcast
-    against `s` ([S, A] params with [S, A, T] s: pass params with a trailing axis).
+    against `s` ([S, A] params with [S, A, T] s: pass params with a trailing axis). `lateral`
+    (same shape as s) offsets the point along the path's left normal.
     """
     pre = np.minimum(s, 0.0)
     on = np.clip(s, 0.0, arc_len)
     post = np.maximum(s - arc_len, 0.0)
-    theta_end = theta0 + kappa * arc_len
-    pos = (anchor + pre[..., None] * _unit(theta0) + _arc_offset(theta0, kappa, on)
-           + post[..., None] * _unit(theta_end))
     heading = theta0 + kappa * on
-    return pos, heading
+    # sin/cos of the heading serve the arc's chord, the straight run after it and the normal
+    c, sn = np.cos(heading), np.sin(heading)
+    c0, s0 = np.cos(theta0), np.sin(theta0)
+    small = np.abs(kappa) < 1e-9
+    k = np.where(small, 1.0, kappa)
+    arc_x = np.where(small, on * c0, (sn - s0) / k)
+    arc_y = np.where(small, on * s0, (c0 - c) / k)
+    end_c = np.cos(theta0 + kappa * arc_len)
+    end_s = np.sin(theta0 + kappa * arc_len)
+    x = anchor[..., 0] + pre * c0 + arc_x + post * end_c
+    y = anchor[..., 1] + pre * s0 + arc_y + post * end_s
+    if lateral is not None:
+        x = x - lateral * sn
+        y = y + lateral * c
+    return np.stack([x, y], -1), heading
 
 
 class _Agents:
@@ -483,10 +495,8 @@ class SyntheticGenerator:
         lat_rec = (ag.lateral[..., None] + ag.lc_delta[..., None] * frac
                    + ag.wander_amp[..., None] * np.sin(2 * np.pi * ag.wander_freq[..., None] * t_rec
                                                         + ag.wander_phase[..., None]))
-        pos, heading = path_pose(ag.anchor[:, :, None, :], ag.theta0[..., None], ag.kappa[..., None],
-                                 ag.arc_len[..., None], s_rec)
-        pos = pos + lat_rec[..., None] * _unit(heading + np.pi / 2)
-        return pos, heading
+        return path_pose(ag.anchor[:, :, None, :], ag.theta0[..., None], ag.kappa[..., None],
+                         ag.arc_len[..., None], s_rec, lateral=lat_rec)
 
     # ----------------------------------------------------------------------------- sensing
     def _observe(self, rng, ag: _Agents, xy, heading, maneuver, ids) -> list[Scene]:
@@ -565,4 +575,4 @@ class SyntheticSource(SceneSource):
         return SyntheticGenerator(self._cfg(split), split).chunk(int(unit))
 
     def fingerprint(self, split: str) -> dict:
-        return {"source": self.name, "split": split, "generator_version": 1, **asdict(self._cfg(split))}
+        return {"source": self.name, "split": split, "generator_version": 2, **asdict(self._cfg(split))}

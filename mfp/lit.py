@@ -69,17 +69,6 @@ def warmup_cosine(step: int, warmup: int, total: int, min_ratio: float) -> float
     return min_ratio + (1 - min_ratio) * 0.5 * (1 + math.cos(math.pi * progress))
 
 
-def flatten_metrics(values: dict) -> dict[str, torch.Tensor]:
-    """Flatten nested metric outputs ({name: {group: value}}) into 'name/group' keys."""
-    out = {}
-    for key, value in values.items():
-        if isinstance(value, dict):
-            out.update({f"{key}/{k}": v for k, v in flatten_metrics(value).items()})
-        else:
-            out[key] = value
-    return out
-
-
 class TrajectoryLitModule(L.LightningModule):
     """Args:
         net: the network (`forward(batch) -> {'traj', 'logits', ('vel')}`).
@@ -206,7 +195,7 @@ class TrajectoryLitModule(L.LightningModule):
         self._eval_step("test", batch, self.test_metrics)
 
     def _log_metrics(self, metrics) -> None:
-        values = flatten_metrics(metrics.compute())
+        values = metrics.compute()  # MetricCollection flattens the per-group dicts
         # a group that saw no sample is absent; NaNs would poison dashboards and checkpoints
         values = {k: v for k, v in values.items() if torch.isfinite(v)}
         self.log_dict(values, sync_dist=False)  # torchmetrics already reduced across ranks

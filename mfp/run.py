@@ -106,8 +106,7 @@ def build_module(cfg: DictConfig, datamodule, net: torch.nn.Module):
     loss_cfg = OmegaConf.to_container(cfg.model.loss, resolve=True)
     if loss_cfg.get("scale") == "auto":
         loss_cfg["scale"] = future_scale(datamodule)
-    loss_cfg.setdefault("dt", datamodule.timing.dt)
-    if loss_cfg.get("dt") is None:
+    if loss_cfg.get("dt") is None:  # absent or null: the data set's step
         loss_cfg["dt"] = datamodule.timing.dt
     loss = hydra.utils.instantiate(loss_cfg)
     module_cfg = OmegaConf.to_container(cfg.model, resolve=True, enum_to_str=True)
@@ -400,8 +399,7 @@ def _plot(cfg: DictConfig, module, datamodule, ckpt, out: Path) -> dict:
         module.load_state_dict(load_checkpoint(ckpt)["state_dict"])
     pcfg = cfg.get("plot") or {}
     role = {"train": "train", "test": "test"}.get(pcfg.get("split", "val"), "val")
-    datamodule.setup({"train": "fit", "val": "validate"}.get(role, role))
-    ds = datamodule.datasets[role]
+    ds = datamodule.dataset(role)
     idx = viz.choose_examples(ds, int(pcfg.get("num_scenes", 16)), seed=int(pcfg.get("seed", 0)))
     batch = ds.__getitems__(idx)
     if datamodule.corruption is not None and datamodule.corruption.active:

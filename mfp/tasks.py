@@ -20,8 +20,7 @@ def _scenes(cfg: DictConfig, datamodule) -> list:
     scene_cfg = (cfg.get("bench") or {}).get("scenes") or {}
     split = scene_cfg.get("split", "val")
     role = {"val": "val", "train": "train", "test": "test"}.get(split, "val")
-    datamodule.setup({"train": "fit", "val": "validate"}.get(role, role))
-    ds = datamodule.datasets[role]
+    ds = datamodule.dataset(role)
     n = min(len(ds), int(scene_cfg.get("num_scenes", 512)))
     return [ds[i] for i in range(n)]
 

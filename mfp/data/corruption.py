@@ -17,18 +17,7 @@ import zlib
 import torch
 
 from mfp.data.batch import SceneBatch, collate_scenes
-
-
-def finite_difference_velocity(xy: torch.Tensor, mask: torch.Tensor, dt: float) -> torch.Tensor:
-    """Torch twin of `mfp.data.tracks.finite_difference_velocity` for [..., T, 2] positions."""
-    v = torch.zeros_like(xy)
-    both = mask[..., 1:] & mask[..., :-1]
-    diff = (xy[..., 1:, :] - xy[..., :-1, :]) / dt
-    v[..., 1:, :] = torch.where(both[..., None], diff, torch.zeros_like(diff))
-    prev = torch.cat([torch.zeros_like(mask[..., :1]), mask[..., :-2]], dim=-1)
-    starts = mask[..., :-1] & ~prev & mask[..., 1:]
-    v[..., :-1, :] = torch.where(starts[..., None], diff, v[..., :-1, :])
-    return v
+from mfp.data.tracks import finite_difference_velocity
 
 
 class Corruption:
@@ -69,5 +58,7 @@ class Corruption:
         hist = batch.hist.clone()
         hist[..., :2] = new_xy
         if hist.shape[-1] >= 4:
-            hist[..., 2:4] = finite_difference_velocity(new_xy, mask, self.dt)
+            # the same finite differences the sources use, on the corrupted positions
+            vel = finite_difference_velocity(new_xy.double().numpy(), mask.numpy(), self.dt)
+            hist[..., 2:4] = torch.from_numpy(vel).to(hist.dtype)
         return batch.replace(hist=hist)

@@ -251,9 +251,14 @@ class TrajectoryDataModule(L.LightningDataModule):
                             progress=self.progress, verify=self.verify)
             self.datasets[role] = CachedScenes(path)
 
-    def _loader(self, role: str, shuffle: bool) -> DataLoader:
+    def dataset(self, role: str) -> CachedScenes:
+        """The opened cache serving `role` (train/val/test/predict), set up on first use."""
         if role not in self.datasets:
-            self.setup(None if role == "train" else {"val": "validate"}.get(role, role))
+            self.setup({"train": "fit", "val": "validate"}.get(role, role))
+        return self.datasets[role]
+
+    def _loader(self, role: str, shuffle: bool) -> DataLoader:
+        self.dataset(role)
         train = role == "train"
         collate = RandomRotation() if (train and self.augment_rotation) else collate_scenes
         if not train and self.corruption is not None and self.corruption.active:

@@ -23,6 +23,17 @@ from torch import Tensor, nn
 from mfp.data.batch import SceneBatch
 
 
+def recent_velocity(hist: Tensor, hist_mask: Tensor, window: int) -> Tensor:
+    """[B, 2] mean of the target's velocity feature over its last `window` observed steps.
+
+    hist [B, A, T_h, F>=4] (vx, vy at 2:4), hist_mask [B, A, T_h]; unobserved steps are left out
+    of the mean (a target observed in none of them gets zero).
+    """
+    w = min(int(window), hist.shape[-2])
+    mask = hist_mask[:, 0, -w:].to(hist.dtype).unsqueeze(-1)  # [B, w, 1]
+    return (hist[:, 0, -w:, 2:4] * mask).sum(1) / mask.sum(1).clamp_min(1.0)
+
+
 class ConstantVelocity(nn.Module):
     """forward(batch: SceneBatch) -> {'traj' [B, K, T_f, 2], 'vel' [B, K, T_f, 2], 'logits' [B, K]}"""
 
@@ -48,10 +59,7 @@ class ConstantVelocity(nn.Module):
         """[B, 2] velocity of agent 0 at the current step."""
         hist = batch.hist[:, 0]
         if hist.shape[-1] >= 4:
-            w = min(self.window, hist.shape[-2])
-            mask = batch.hist_mask[:, 0, -w:].to(hist.dtype).unsqueeze(-1)  # [B, w, 1]
-            total = (hist[:, -w:, 2:4] * mask).sum(1)
-            return total / mask.sum(1).clamp_min(1.0)
+            return recent_velocity(batch.hist, batch.hist_mask, self.window)
         if hist.shape[-2] < 2:
             return torch.zeros_like(hist[:, -1, :2])
         seen = batch.hist_mask[:, 0, -2].unsqueeze(-1).to(hist.dtype)

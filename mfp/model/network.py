@@ -41,6 +41,7 @@ from torch import Tensor, nn
 
 from mfp.data.batch import SceneBatch
 from mfp.model.attention import ATTENTION_MODES
+from mfp.model.baselines import recent_velocity
 from mfp.model.decoder import MultimodalHead
 from mfp.model.frequency import HistoryEmbedding, MoEFrequencyFilter
 from mfp.model.spatial import ModeQueryDecoder, SocialEncoder
@@ -128,9 +129,7 @@ class MFPNet(nn.Module):
             # The head regresses offsets from the target's constant-velocity extrapolation (mean
             # velocity of its last cv_window observed steps), so training starts from the
             # kinematic floor instead of from zero; cv_anchor=False regresses positions directly.
-            w = min(self.cv_window, t_h)
-            m = hist_mask[:, 0, -w:].to(hist.dtype).unsqueeze(-1)
-            v = (hist[:, 0, -w:, 2:4] * m).sum(1) / m.sum(1).clamp_min(1.0)  # [B, 2]
+            v = recent_velocity(hist, hist_mask, self.cv_window)  # [B, 2]
             out["traj"] = out["traj"] + self.horizon.view(1, 1, -1, 1) * v.view(b, 1, 1, 2)
             out["vel"] = out["vel"] + v.view(b, 1, 1, 2)
         return out

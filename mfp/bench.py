@@ -19,6 +19,10 @@ Protocol (fixed; knobs in `conf/bench/default.yaml`):
   an assumption (true of Xeon Skylake-SP and later server cores, stated in bench.json); the
   clock is the nominal "cpu MHz", not turbo.
 - Peak memory: the process's peak resident set (`ru_maxrss`) after each stage.
+- Allocator: `mfp.run` (and `python -m mfp.bench`) tune glibc malloc first
+  (`mfp.runtime.tune_malloc`, `runtime.tune_malloc: false` to skip), so freed tensors are reused
+  instead of page-faulted in again each forward; bench.json says which (`malloc`), and
+  `benchmarks/allocator.py` measures the difference.
 - Backends: `eager`; `compile` (torch.compile, inductor, `dynamic=False`: every batch size
   compiles its own graph on its first call, reported as `compile_s` and kept out of the
   latencies; `compile_freezing` / `compile_cpp_wrapper` / `compile_mode` pick the inductor
@@ -54,6 +58,7 @@ from torch import nn
 from torch.utils.flop_counter import FlopCounterMode
 
 from mfp.data.batch import Scene, SceneBatch, collate_scenes
+from mfp.runtime import malloc_state, tune_malloc
 
 DEFAULTS: dict = {
     "backend": "eager",
@@ -297,9 +302,17 @@ def time_runners(runners: Mapping[str, Runner], batch: SceneBatch, warmup: int,
 
 
 def forward_flops(net: nn.Module, batch: SceneBatch) -> int:
+    """Matmul / attention FLOPs of one forward. Counted on the plain Linear path: the flop
+    counter knows aten ops only, not the fused oneDNN call (the same matmuls, mfp.model.fused)."""
+    from mfp.model.fused import set_fused
+
     counter = FlopCounterMode(display=False)
-    with torch.inference_mode(), counter:
-        net(batch)
+    previous = set_fused(False)
+    try:
+        with torch.inference_mode(), counter:
+            net(batch)
+    finally:
+        set_fused(previous)
     return int(counter.get_total_flops())
 
 
@@ -425,6 +438,7 @@ def run_bench(net: nn.Module, scenes, cfg: dict, out_dir: str | Path,
         "config": {k: cfg[k] for k in DEFAULTS},
         "torch": torch.__version__,
         "threads": torch.get_num_threads(),
+        "malloc": malloc_state(),
         "cpu": cpu_info(),
         "load_avg_start": list(os.getloadavg()),
         "scenes": {"given": len(scenes), "used": len(pool),
@@ -634,7 +648,11 @@ def main(argv: Sequence[str] | None = None) -> dict:
     parser.add_argument("--bf16", action="store_true")
     parser.add_argument("--onnx-path", default=None)
     parser.add_argument("--out", default="outputs/bench")
+    parser.add_argument("--default-malloc", action="store_true",
+                        help="leave glibc malloc untuned (mfp.runtime.tune_malloc)")
     args = parser.parse_args(argv)
+    if not args.default_malloc:
+        tune_malloc()
     torch.manual_seed(args.seed)
     net = build_net(args)
     others = {}

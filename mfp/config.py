@@ -95,6 +95,7 @@ class ConfigSchema:
     print_config: bool = True
     plot: Any = None
     eval: Any = None
+    runtime: Any = None
 
 
 def register() -> None:

@@ -203,6 +203,10 @@ def run(cfg: DictConfig) -> float | None:
     then with `status: failed` and the `error`, so a sweep's tables can mark the job.
     """
     started = time.perf_counter()
+    if (cfg.get("runtime") or {}).get("tune_malloc", True):
+        from mfp.runtime import tune_malloc
+
+        tune_malloc()
     out = output_dir(cfg)
     out.mkdir(parents=True, exist_ok=True)
     if cfg.get("print_config", True):

@@ -127,3 +127,16 @@ def test_compile_backend_runs_every_batch_size(scenes, tmp_path) -> None:
     for entry in report["batches"].values():
         assert entry["compile_s"] >= 0
         assert set(entry["timings"]) == {"model[compile]", "model[eager]"}
+
+
+def test_flops_are_counted_also_where_linears_run_fused(scenes, monkeypatch) -> None:
+    """FlopCounterMode sees aten matmuls only; the fused oneDNN Linear must not hide them."""
+    from mfp.bench import forward_flops, make_batch
+    from mfp.model import fused
+
+    net = MFPNet(**SMALL).eval()
+    batch = make_batch(scenes_with_agents(scenes, 5), 4)
+    plain = forward_flops(net, batch)
+    monkeypatch.setattr(fused, "FUSED_MIN_ROWS", 1)  # every Linear takes the fused path
+    assert forward_flops(net, batch) == plain > 0
+    assert fused._enabled  # the counter restores the switch

@@ -42,6 +42,8 @@ Speed (issue 7; each is the same function, pinned by the tests above):
 - The mixes are one `torch.lerp` each: `lerp(SA, DA, G) = G DA + (1 - G) SA`, and for
   `weighted` `lerp(SA, DA, w_1)` (w_1 + w_2 = 1).
 - The gate's `[B, L_q, L_k, H]` hidden tensor is allocated once (ReLU and sigmoid in place).
+- Projections go through `mfp.model.fused.linear`: one oneDNN call with the bias fused in at
+  large eager inference batches, `F.linear` everywhere else.
 """
 
 from __future__ import annotations
@@ -52,6 +54,8 @@ from typing import NamedTuple
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+
+from mfp.model.fused import linear
 
 ATTENTION_MODES: tuple[str, ...] = ("selective", "dense", "sparse", "weighted")
 
@@ -172,8 +176,8 @@ class SelectiveAttention(nn.Module):
     def gate(self, query: Tensor, context: Tensor) -> Tensor:
         """G = sigmoid(MLP([s_a ; s_b])) without the concatenation: [B, 1, L_q, L_k]."""
         b, l_q, _ = query.shape
-        u = self.gate_q(query)  # [B, L_q, H]
-        v = self.gate_k(context)  # [B, L_k, H]
+        u = linear(query, self.gate_q)  # [B, L_q, H]
+        v = linear(context, self.gate_k)  # [B, L_k, H]
         # in place: the [B, L_q, L_k, H] tensor is the gate's only L^2 cost, allocate it once
         hidden = (u.unsqueeze(2) + v.unsqueeze(1)).relu_()
         return self.gate_out(hidden).sigmoid_().view(b, 1, l_q, context.shape[1])
@@ -182,8 +186,8 @@ class SelectiveAttention(nn.Module):
         b, l_q, _ = query.shape
         l_k = context.shape[1]
         dropout = self.dropout if self.training else 0.0
-        q = self.q(query).view(b, l_q, self.heads, self.head_dim).transpose(1, 2)
-        k, v = self.kv(context).view(b, l_k, 2, self.heads, self.head_dim).permute(
+        q = linear(query, self.q).view(b, l_q, self.heads, self.head_dim).transpose(1, 2)
+        k, v = linear(context, self.kv).view(b, l_k, 2, self.heads, self.head_dim).permute(
             2, 0, 3, 1, 4).unbind(0)
         if self.mode == "dense":
             out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask.bias,
@@ -206,5 +210,5 @@ class SelectiveAttention(nn.Module):
     def _merge(self, heads: Tensor, mask: AttentionMask) -> Tensor:
         """[B, h, L_q, d_k] -> output projection [B, L_q, D], rows without a key zeroed."""
         b, _, l_q, _ = heads.shape
-        out = self.out(heads.transpose(1, 2).reshape(b, l_q, self.dim))
+        out = linear(heads.transpose(1, 2).reshape(b, l_q, self.dim), self.out)
         return out if mask.empty is None else out.masked_fill(mask.empty, 0.0)

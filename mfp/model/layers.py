@@ -17,6 +17,7 @@ from __future__ import annotations
 from torch import Tensor, nn
 
 from mfp.model.attention import AttentionMask, SelectiveAttention
+from mfp.model.fused import linear
 
 
 class MLP(nn.Sequential):
@@ -24,6 +25,11 @@ class MLP(nn.Sequential):
 
     def __init__(self, in_dim: int, hidden: int, out_dim: int) -> None:
         super().__init__(nn.Linear(in_dim, hidden), nn.ReLU(), nn.Linear(hidden, out_dim))
+
+    def forward(self, x: Tensor) -> Tensor:
+        # Linear + ReLU as one fused call at inference (mfp.model.fused); the Sequential keeps
+        # the checkpoint names 0. / 2.
+        return linear(linear(x, self[0], "relu"), self[2])
 
 
 class AttentionBlock(nn.Module):
@@ -74,6 +80,6 @@ class AttentionBlock(nn.Module):
             assert self.norm_kv is not None, "built without cross=True"
             kv = self.norm_kv(context)
         x = x + self._drop(self.attn(q, kv, mask), self.drop)
-        up, act, drop, down = self.ffn  # the Sequential keeps the checkpoint names ffn.0 / ffn.3
-        h = self._drop(act(up(self.norm_ff(x))), drop)
-        return x + self._drop(down(h), self.drop)
+        up, _, drop, down = self.ffn  # the Sequential keeps the checkpoint names ffn.0 / ffn.3
+        h = self._drop(linear(self.norm_ff(x), up, "gelu"), drop)
+        return x + self._drop(linear(h, down), self.drop)

@@ -17,7 +17,7 @@ import pytest
 import torch
 
 from mfp.data.batch import SceneBatch
-from mfp.model import MFPNet
+from mfp.model import MFPNet, fused
 
 REFERENCE = torch.load(Path(__file__).with_name("reference_outputs.pt"), weights_only=True)
 
@@ -38,13 +38,19 @@ def _batch(inputs: dict) -> SceneBatch:
 
 
 @pytest.mark.parametrize("name", sorted(REFERENCE))
-@pytest.mark.parametrize("grad_mode", ["inference", "no_grad"])
-def test_outputs_match_frozen_reference(name: str, grad_mode: str) -> None:
+@pytest.mark.parametrize("grad_mode", ["inference", "no_grad", "inference-fused"])
+def test_outputs_match_frozen_reference(name: str, grad_mode: str, monkeypatch) -> None:
+    """`inference-fused` lowers the size threshold of mfp.model.fused so every Linear of the
+    small reference batch takes the oneDNN path (at real sizes only the large ones do)."""
+    if grad_mode == "inference-fused":
+        if not fused._ONEDNN:
+            pytest.skip("this torch build has no oneDNN linear primitive")
+        monkeypatch.setattr(fused, "FUSED_MIN_ROWS", 1)
     case = REFERENCE[name]
     net = MFPNet(**case["kwargs"])
     net.load_state_dict(_state_dict(case), strict=True)  # names and shapes unchanged
     net.eval()
-    ctx = torch.inference_mode() if grad_mode == "inference" else torch.no_grad()
+    ctx = torch.no_grad() if grad_mode == "no_grad" else torch.inference_mode()
     with ctx:
         out = net(_batch(case["inputs"]))
     for key, want in case["outputs"].items():

@@ -1,0 +1,114 @@
+"""The two eager speed-ups outside the model's maths, side by side: glibc malloc defaults against
+`mfp.runtime.tune_malloc`, and `F.linear` + activation against the fused oneDNN call
+(`mfp.model.fused`).
+
+    python benchmarks/allocator.py                                  # synthetic scenes
+    python benchmarks/allocator.py --source data/cache/argoverse-val-<hash> --rounds 6
+    python benchmarks/allocator.py --ckpt path/to/last.ckpt --train # + forward/backward
+
+The allocator is a process-wide setting (and glibc cannot return to its adaptive default once
+tuned), so the two settings cannot share a process. Instead each round starts one child process
+per setting, in alternating order, and each child times the eager forward at every batch size
+with the bench's protocol (`mfp.bench.time_runners`: warm-up, then timed forwards, median),
+the fused and the plain Linear path round-robin in the same loop (`mfp.model.fused.set_fused`).
+Reported per batch size: the median over rounds of each cell's median, and the ratios to the
+plain path under glibc defaults (the code before both changes; below 1 is faster). With `--train`, forward + backward of one training step
+at batch 64 as well (`mfp.bench.train_throughput`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import subprocess
+import sys
+
+
+def child(args: argparse.Namespace) -> dict:
+    import torch
+
+    from mfp.bench import (
+        build_net,
+        eager_runner,
+        load_scenes,
+        make_batch,
+        scenes_with_agents,
+        source_kwargs,
+        time_runners,
+        train_throughput,
+    )
+    from mfp.model.fused import set_fused
+    from mfp.runtime import tune_malloc
+
+    state = tune_malloc() if args.setting == "tuned" else {"tuned": False}
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(args.seed)
+    net = build_net(args)
+    scenes = scenes_with_agents(load_scenes(args.source, args.num_scenes, root=args.root,
+                                            split=args.split, **source_kwargs(args)), args.agents)
+    out: dict = {"setting": args.setting, "malloc": state, "ms": {}}
+
+    def runner(fused: bool):
+        run = eager_runner(net)
+
+        def call(batch):
+            set_fused(fused)
+            return run(batch)
+        return call
+
+    for size in args.batch_sizes:
+        stats = time_runners({"plain": runner(False), "fused": runner(True)},
+                             make_batch(scenes, size), args.warmup, args.iters)
+        for path, s in stats.items():
+            out["ms"][f"{size}/{path}"] = s["median_ms"]
+    if args.train:  # training never takes the fused path (autograd records)
+        train = train_throughput(net, make_batch(scenes, 64), iters=args.train_iters)
+        out["ms"]["train64"] = train["median_ms"]
+    return out
+
+
+def main() -> None:
+    from mfp.bench import add_model_args
+
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    add_model_args(ap)
+    ap.add_argument("--rounds", type=int, default=4)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--agents", type=int, default=17)
+    ap.add_argument("--batch-sizes", type=lambda s: [int(x) for x in s.split(",")],
+                    default=[1, 32, 64])
+    ap.add_argument("--warmup", type=int, default=10)
+    ap.add_argument("--iters", type=int, default=60)
+    ap.add_argument("--train", action="store_true")
+    ap.add_argument("--train-iters", type=int, default=10)
+    ap.add_argument("--setting", choices=["tuned", "default"], help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.setting:  # a child: one setting, JSON on stdout's last line
+        print(json.dumps(child(args)))
+        return
+    argv = sys.argv[1:]
+    results: dict[str, list[dict]] = {"tuned": [], "default": []}
+    for r in range(args.rounds):
+        for setting in (("tuned", "default") if r % 2 == 0 else ("default", "tuned")):
+            proc = subprocess.run([sys.executable, __file__, *argv, "--setting", setting],
+                                  check=True, capture_output=True, text=True)
+            results[setting].append(json.loads(proc.stdout.strip().splitlines()[-1]))
+            print(f"round {r} {setting}: {results[setting][-1]['ms']}", flush=True)
+    med = {s: {k: statistics.median(x["ms"][k] for x in runs) for k in runs[0]["ms"]}
+           for s, runs in results.items()}
+    print(f"\nmedian over {args.rounds} rounds, ms (x: ratio to plain Linear under glibc defaults)")
+    print(f"{'batch':>8} {'default+plain':>14} {'default+fused':>14} {'tuned+plain':>14} "
+          f"{'tuned+fused':>14}")
+    for size in [str(b) for b in args.batch_sizes]:
+        base = med["default"][f"{size}/plain"]
+        cells = [med[s][f"{size}/{p}"] for s in ("default", "tuned") for p in ("plain", "fused")]
+        print(f"{size:>8} " + " ".join(f"{c:7.2f} {c / base:5.2f}x" for c in cells))
+    if args.train:
+        d, t = med["default"]["train64"], med["tuned"]["train64"]
+        print(f"train64: default {d:.1f} ms, tuned {t:.1f} ms ({t / d:.2f}x)")
+    print("malloc:", results["tuned"][0]["malloc"])
+
+
+if __name__ == "__main__":
+    main()

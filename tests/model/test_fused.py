@@ -1,0 +1,78 @@
+"""mfp.model.fused: the oneDNN Linear + bias + activation path is the same function as
+`F.linear` + activation, and it is taken only where it may be (eager CPU fp32 inference on
+large inputs), never where autograd, autocast, tracing or compiling needs the standard ops."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from mfp.model import MFPNet, fused
+from mfp.model.fused import FUSED_MIN_ROWS, fused_active, linear, set_fused
+
+pytestmark = pytest.mark.skipif(not fused._ONEDNN, reason="no oneDNN linear primitive in this build")
+
+ACT = {"none": lambda y: y, "relu": F.relu, "gelu": F.gelu}
+
+
+@pytest.mark.parametrize("activation", sorted(ACT))
+@pytest.mark.parametrize("bias", [True, False])
+def test_fused_linear_equals_linear_then_activation(activation: str, bias: bool) -> None:
+    torch.manual_seed(0)
+    layer = nn.Linear(24, 40, bias=bias)
+    x = torch.randn(3, FUSED_MIN_ROWS, 24) * 3
+    strided = torch.randn(3, 24, FUSED_MIN_ROWS).transpose(1, 2) * 3  # not contiguous
+    with torch.inference_mode():
+        for inp in (x, strided):
+            assert fused_active(inp)
+            got = linear(inp, layer, activation)
+            want = ACT[activation](F.linear(inp, layer.weight, layer.bias))
+            assert got.shape == want.shape == (3, FUSED_MIN_ROWS, 40)
+            torch.testing.assert_close(got, want, atol=1e-5, rtol=1e-5)
+
+
+def test_fused_path_is_taken_only_where_it_may_be() -> None:
+    big = torch.randn(FUSED_MIN_ROWS, 8)
+    small = torch.randn(FUSED_MIN_ROWS - 1, 8)
+    with torch.inference_mode():
+        assert fused_active(big) and not fused_active(small)
+        assert not fused_active(big.double())
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            assert not fused_active(big)
+        previous = set_fused(False)
+        try:
+            assert not fused_active(big)
+        finally:
+            set_fused(previous)
+    with torch.no_grad():
+        assert fused_active(big)
+    assert not fused_active(big)  # grad enabled: training keeps autograd-aware ops
+    assert not fused_active(big.requires_grad_())
+
+
+def test_training_step_never_calls_the_primitive(monkeypatch) -> None:
+    """With gradients on, the fused op must not run (it has no autograd formula)."""
+    def boom(*args, **kwargs):
+        raise AssertionError("oneDNN primitive called while autograd records")
+
+    monkeypatch.setattr(fused, "FUSED_MIN_ROWS", 1)
+    net = MFPNet(hidden=16, heads=2, gate_hidden=4, ffn_mult=2, t_h=6, t_f=4, num_modes=2)
+    batch_hist = torch.randn(2, 3, 6, 4)
+    from mfp.data.batch import SceneBatch
+
+    batch = SceneBatch(hist=batch_hist, hist_mask=torch.ones(2, 3, 6, dtype=torch.bool),
+                       agent_mask=torch.ones(2, 3, dtype=torch.bool),
+                       agent_type=torch.zeros(2, 3, dtype=torch.long), origin=torch.zeros(2, 2),
+                       heading=torch.zeros(2), scene_id=[], maneuver=torch.zeros(2, dtype=torch.long))
+    with torch.inference_mode():
+        calls = []
+        real = torch.ops.mkldnn._linear_pointwise
+        monkeypatch.setattr(fused, "_primitive", lambda *a: calls.append(1) or real(*a))
+        net.eval()(batch)
+        assert calls, "inference at FUSED_MIN_ROWS=1 should use the primitive"
+    monkeypatch.setattr(fused, "_primitive", boom)
+    out = net.train()(batch)
+    (out["traj"].sum() + out["vel"].sum() + out["logits"].sum()).backward()
+    assert net.head.traj[0].weight.grad is not None and net.embed.mlp[0].weight.grad is not None

@@ -33,6 +33,11 @@ Open choices resolved (method.md section 1):
   a few dozen steps, where a matmul is faster than an FFT call, and the graph stays plain
   matmuls for export. Tests check them against `torch.fft.rfft` / `torch.fft.irfft`.
 - `|X|` uses `sqrt(re^2 + im^2 + 1e-12)` so the gradient stays finite at the (zero) DC bin.
+
+Speed (issue 7): the forward never normalises. sigma cancels in the output, the DC bin carries
+mu through the transform pair, and the gate's normalised magnitudes come from the raw spectrum
+with Parseval's sigma^2 (`expert_gates`): the same function without four passes over
+`[B', T_h, C]` (0.62x the filter's time at batch 32; tests pin it to the definition above).
 """
 
 from __future__ import annotations
@@ -126,23 +131,37 @@ class MoEFrequencyFilter(nn.Module):
         self.register_buffer("idft", inverse, persistent=False)
         self.register_buffer("bands", bands, persistent=False)
         self.register_buffer("dc", dc, persistent=False)
+        # Parseval weights of the non-DC bins (w_f / T^2), and the non-DC indicator [F, 1]
+        weight = torch.full((self.bins,), 2.0)
+        weight[0] = 0.0
+        if seq_len % 2 == 0 and self.bins > 1:
+            weight[-1] = 1.0
+        self.register_buffer("parseval", weight / seq_len**2, persistent=False)
+        self.register_buffer("ac", (1.0 - dc).unsqueeze(-1), persistent=False)
         self.num_experts = bands.shape[0]
         self.gate = nn.Linear(self.bins, self.num_experts)
 
     def expert_gates(self, spectrum: Tensor) -> Tensor:
-        """softmax(Linear(mean_c |X|)): spectrum [B', 2F, C] -> [B', N]."""
+        """softmax(Linear(mean_c |X|)) with X the spectrum of the instance-normalised series,
+        from the spectrum of the raw series, spectrum [B', 2F, C] -> [B', N].
+
+        Normalising rescales every non-DC bin by 1 / sigma and zeroes the DC bin, and sigma^2 is
+        the power of the non-DC bins (Parseval: var = sum_f w_f |X_f|^2 / T^2, w_f = 2 but 1 at
+        Nyquist), so |X_norm,f| = sqrt(|X_f|^2 / (var + eps) + 1e-12) needs no pass over time."""
         re, im = spectrum[..., : self.bins, :], spectrum[..., self.bins :, :]
-        magnitude = (re.square() + im.square() + 1e-12).sqrt().mean(dim=-1)
+        power = re.square() + im.square()  # [B', F, C]
+        var = torch.matmul(self.parseval, power).unsqueeze(-2)  # [B', 1, C]
+        magnitude = (power * self.ac / (var + self.eps) + 1e-12).sqrt().mean(dim=-1)
         return self.gate(magnitude).softmax(dim=-1)
 
     def forward(self, e: Tensor, gates: Tensor | None = None) -> Tensor:
-        mu = e.mean(dim=-2, keepdim=True)
-        centred = e - mu
-        sigma = (centred.square().mean(dim=-2, keepdim=True) + self.eps).sqrt()
-        spectrum = self.dft @ (centred / sigma)  # [B', 2F, C]
+        # Same function as mu + sigma * irFFT(Y) on the normalised series (module docstring),
+        # computed without normalising: the mixture is linear, so sigma cancels, and the DC bin
+        # (gain 1, no band covers it) carries mu through the transform pair unchanged.
+        spectrum = self.dft @ e  # [B', 2F, C]
         if gates is None:
             gates = self.expert_gates(spectrum)
         # Masks partition the bins, so the expert mixture is one gain per bin.
         gain = gates @ self.bands + self.dc  # [B', F]
         gain = torch.cat([gain, gain], dim=-1).unsqueeze(-1)  # [B', 2F, 1]
-        return (self.idft @ (spectrum * gain)) * sigma + mu
+        return self.idft @ (spectrum * gain)

@@ -86,10 +86,12 @@ for f in sorted(glob.glob(sys.argv[1] + "/av1_real/train/multiruns/*/*/metrics.j
         print(m["best_checkpoint"]); break' "$LOGS")
     [ -n "$ckpt" ] || { echo "no finished av1_real full-model run under $LOGS; run the av1_real section first" >&2; exit 1; }
     if [ "$1" = bench ]; then
-      # run it on an idle machine: 2 threads, eager and torch.compile side by side, the three
-      # other attention mechanisms timed in the same loop (random weights; only their speed counts)
+      # run it on an idle machine: 2 threads, eager and torch.compile side by side (each also
+      # under bf16 autocast), the three other attention mechanisms timed in the same loop
+      # (random weights; only their speed counts), training throughput and the agent sweep
       $PY -m mfp.run task=bench data=av1_real data.root="$AV1" ckpt_path="$ckpt" \
         bench.backend="${BENCH_BACKEND:-compile}" 'bench.batch_sizes=[1,32,64]' \
+        bench.bf16=true bench.train=true 'bench.sweep_agents=[10,25,50,100,200,300]' \
         '+bench.variants={dense: {temporal_attention: dense, spatial_attention: dense}, sparse: {temporal_attention: sparse, spatial_attention: sparse}, weighted: {temporal_attention: weighted, spatial_attention: weighted}}' \
         paths.log_dir="$LOGS/bench"
     else

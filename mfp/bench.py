@@ -29,7 +29,8 @@ Protocol (fixed; knobs in `conf/bench/default.yaml`):
   options, see `compile_options`; any failure is caught and reported); `onnxruntime` (exports
   ONNX with `mfp.export` unless `onnx_path` is given, then runs it in a session with every
   graph optimisation, sequential execution and `threads` intra-op threads; `onnx_spinning`);
-  `bf16: true` also times eager under CPU bf16 autocast and reports its speed-up and the
+  `bf16: true` also times eager under CPU bf16 autocast (with the compile backend, a compiled
+  graph under autocast as well, `model[compile-bf16]`) and reports its speed-up and the
   minADE / minFDE (Argoverse convention, K = all modes) of both precisions on the scenes.
 - `sweep_agents`: batch-1 latency against the number of agents per scene (scenes are grown past
   their own size with agents borrowed from other scenes: a cost curve, not a data set), plotted
@@ -245,16 +246,17 @@ def eager_runner(net: nn.Module, bf16: bool = False) -> Runner:
 
 
 def make_runner(net: nn.Module, backend: str, cfg: dict, scenes: Sequence[Scene],
-                out_dir: Path) -> tuple[Runner, dict]:
-    """The forward of `net` on `backend`, and facts about it for the report."""
+                out_dir: Path, *, bf16: bool = False) -> tuple[Runner, dict]:
+    """The forward of `net` on `backend` (`bf16`: under CPU bf16 autocast; eager and compile
+    only), and facts about it for the report."""
     if backend == "eager":
-        return eager_runner(net), {}
+        return eager_runner(net, bf16=bf16), {}
     if backend == "compile":
         options = compile_options(cfg)
         # dynamic=False: one specialised graph per input shape, so batch 1 / 32 / 64 each
         # compile once on their first call (timed apart as compile_s, never as latency)
         compiled = torch.compile(net, dynamic=False, options=options or None)
-        return eager_runner(compiled), {"compile_mode": cfg.get("compile_mode"),
+        return eager_runner(compiled, bf16=bf16), {"compile_mode": cfg.get("compile_mode"),
                                         "inductor_options": options, "dynamic": False}
     if backend == "onnxruntime":
         from mfp.export import OnnxRunner, export_onnx, onnx_available
@@ -411,6 +413,21 @@ def agent_sweep(runner: Runner, scenes: Sequence[Scene], counts: Sequence[int], 
     return {"rows": rows, "plot": str(path)}
 
 
+def _first_call(runners: dict[str, Runner], name: str, batch: SceneBatch,
+                info: dict) -> float | None:
+    """Seconds of `name`'s first call (its compile); on failure it is reported in `info` and
+    dropped, so the other runners still time."""
+    t0 = time.perf_counter()
+    try:
+        with torch.inference_mode():
+            runners[name](batch)
+    except Exception as err:  # noqa: BLE001 - report, keep timing the others
+        info[f"{name} error"] = f"{type(err).__name__}: {err}".splitlines()[0][:500]
+        runners.pop(name)
+        return None
+    return round(time.perf_counter() - t0, 1)
+
+
 # ----------------------------------------------------------------------------- entry point
 def run_bench(net: nn.Module, scenes, cfg: dict, out_dir: str | Path,
               others: Mapping[str, nn.Module] | None = None, meta: Mapping | None = None) -> dict:
@@ -458,6 +475,11 @@ def run_bench(net: nn.Module, scenes, cfg: dict, out_dir: str | Path,
         runners["model[eager]"] = eager_runner(net)
     if cfg["bf16"]:
         runners["model[eager-bf16]"] = eager_runner(net, bf16=True)
+        if backend == "compile" and "model[compile]" in runners:
+            # a graph of its own: inductor fuses the casts into the neighbouring kernels, the
+            # cost that makes eager autocast slower than fp32 on small tensors
+            runners["model[compile-bf16]"], _ = make_runner(net, "compile", cfg, pool, out_dir,
+                                                            bf16=True)
     for name, model in others.items():
         runners[f"{name}[eager]"] = eager_runner(model)
     report["backend"] = backend_info
@@ -472,6 +494,9 @@ def run_bench(net: nn.Module, scenes, cfg: dict, out_dir: str | Path,
                 with torch.inference_mode():
                     runners[f"model[{backend}]"](batch)
                 entry["compile_s"] = round(time.perf_counter() - t0, 1)
+                if "model[compile-bf16]" in runners:
+                    entry["compile_bf16_s"] = _first_call(runners, "model[compile-bf16]", batch,
+                                                          backend_info)
             timed = time_runners(runners, batch, int(cfg["warmup"]), int(cfg["iters"]))
         except Exception as err:
             if f"model[{backend}]" not in runners or backend == "eager":
@@ -539,6 +564,10 @@ def format_table(report: dict) -> str:
     compiles = {bs: e["compile_s"] for bs, e in report["batches"].items() if "compile_s" in e}
     if compiles:
         shown = ", ".join(f"batch {bs}: {t:.1f} s" for bs, t in compiles.items())
+        bf16 = {bs: e["compile_bf16_s"] for bs, e in report["batches"].items()
+                if e.get("compile_bf16_s") is not None}
+        if bf16:
+            shown += " (bf16: " + ", ".join(f"{t:.1f} s" for t in bf16.values()) + ")"
         lines.append(f"compile time (first call per shape, not in the latencies): {shown}; "
                      f"inductor options {report['backend'].get('inductor_options')}")
     params = ", ".join(f"{k} {v:,}" for k, v in report["parameters"].items())

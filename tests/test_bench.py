@@ -129,6 +129,16 @@ def test_compile_backend_runs_every_batch_size(scenes, tmp_path) -> None:
         assert set(entry["timings"]) == {"model[compile]", "model[eager]"}
 
 
+@pytest.mark.slow
+def test_compile_backend_with_bf16_times_a_compiled_autocast_graph(scenes, tmp_path) -> None:
+    report = run_bench(MFPNet(**SMALL), scenes, {**TINY, "backend": "compile", "bf16": True,
+                                                 "batch_sizes": [2]}, tmp_path)
+    entry = report["batches"]["2"]
+    assert entry["compile_bf16_s"] >= 0, report["backend"]
+    assert set(entry["timings"]) == {"model[compile]", "model[compile-bf16]", "model[eager]",
+                                     "model[eager-bf16]"}
+
+
 def test_flops_are_counted_also_where_linears_run_fused(scenes, monkeypatch) -> None:
     """FlopCounterMode sees aten matmuls only; the fused oneDNN Linear must not hide them."""
     from mfp.bench import forward_flops, make_batch

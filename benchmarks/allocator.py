@@ -12,7 +12,9 @@ per setting, in alternating order, and each child times the eager forward at eve
 with the bench's protocol (`mfp.bench.time_runners`: warm-up, then timed forwards, median),
 the fused and the plain Linear path round-robin in the same loop (`mfp.model.fused.set_fused`).
 Reported per batch size: the median over rounds of each cell's median, and the ratios to the
-plain path under glibc defaults (the code before both changes; below 1 is faster). With `--train`, forward + backward of one training step
+plain path under glibc defaults (the code before both changes; below 1 is faster); the median
+of the per-round ratios (children that ran back to back); and, per setting, page faults and
+kernel CPU time per forward, which do not depend on how busy a shared machine is. With `--train`, forward + backward of one training step
 at batch 64 as well (`mfp.bench.train_throughput`).
 """
 
@@ -20,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import resource
 import statistics
 import subprocess
 import sys
@@ -47,7 +50,7 @@ def child(args: argparse.Namespace) -> dict:
     net = build_net(args)
     scenes = scenes_with_agents(load_scenes(args.source, args.num_scenes, root=args.root,
                                             split=args.split, **source_kwargs(args)), args.agents)
-    out: dict = {"setting": args.setting, "malloc": state, "ms": {}}
+    out: dict = {"setting": args.setting, "malloc": state, "ms": {}, "faults": {}, "sys_ms": {}}
 
     def runner(fused: bool):
         run = eager_runner(net)
@@ -58,10 +61,21 @@ def child(args: argparse.Namespace) -> dict:
         return call
 
     for size in args.batch_sizes:
-        stats = time_runners({"plain": runner(False), "fused": runner(True)},
-                             make_batch(scenes, size), args.warmup, args.iters)
+        batch = make_batch(scenes, size)
+        stats = time_runners({"plain": runner(False), "fused": runner(True)}, batch,
+                             args.warmup, args.iters)
         for path, s in stats.items():
             out["ms"][f"{size}/{path}"] = s["median_ms"]
+        # what the allocator costs, independent of the machine's speed of the moment: page
+        # faults and kernel CPU time per forward (fused path)
+        fused = runner(True)
+        with torch.inference_mode():
+            before = resource.getrusage(resource.RUSAGE_SELF)
+            for _ in range(args.iters):
+                fused(batch)
+            after = resource.getrusage(resource.RUSAGE_SELF)
+        out["faults"][str(size)] = (after.ru_minflt - before.ru_minflt) / args.iters
+        out["sys_ms"][str(size)] = (after.ru_stime - before.ru_stime) * 1e3 / args.iters
     if args.train:  # training never takes the fused path (autograd records)
         train = train_throughput(net, make_batch(scenes, 64), iters=args.train_iters)
         out["ms"]["train64"] = train["median_ms"]
@@ -97,6 +111,11 @@ def main() -> None:
             print(f"round {r} {setting}: {results[setting][-1]['ms']}", flush=True)
     med = {s: {k: statistics.median(x["ms"][k] for x in runs) for k in runs[0]["ms"]}
            for s, runs in results.items()}
+    # per-round ratios pair the two children that ran back to back, so slow drifts of a
+    # shared machine cancel; their median is the figure to quote
+    paired = {k: statistics.median(t["ms"][k] / d["ms"][k]
+                                   for t, d in zip(results["tuned"], results["default"]))
+              for k in results["tuned"][0]["ms"]}
     print(f"\nmedian over {args.rounds} rounds, ms (x: ratio to plain Linear under glibc defaults)")
     print(f"{'batch':>8} {'default+plain':>14} {'default+fused':>14} {'tuned+plain':>14} "
           f"{'tuned+fused':>14}")
@@ -107,6 +126,14 @@ def main() -> None:
     if args.train:
         d, t = med["default"]["train64"], med["tuned"]["train64"]
         print(f"train64: default {d:.1f} ms, tuned {t:.1f} ms ({t / d:.2f}x)")
+    for s in ("default", "tuned"):
+        runs = results[s]
+        print(f"{s}: page faults / forward " + ", ".join(
+            f"b{k} {statistics.median(r['faults'][k] for r in runs):.0f}" for k in runs[0]["faults"])
+              + "; kernel CPU ms / forward " + ", ".join(
+            f"b{k} {statistics.median(r['sys_ms'][k] for r in runs):.1f}" for k in runs[0]["sys_ms"]))
+    print("median of per-round ratios tuned / default (same Linear path): "
+          + ", ".join(f"{k} {v:.2f}x" for k, v in paired.items()))
     print("malloc:", results["tuned"][0]["malloc"])
 
 

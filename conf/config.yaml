@@ -34,7 +34,7 @@ plot:                  # task=plot (mfp/viz.py): a grid and one PNG per scene, b
   cols: 4
   seed: 0
 runtime:               # process settings applied before any task (mfp/runtime.py)
-  tune_malloc: true      # glibc keeps freed tensors for reuse: no page faults per batch (0.73x forward at batch 32)
+  tune_malloc: true      # glibc keeps freed tensors for reuse: no page faults per batch (up to 0.8x forward time)
 export:                # task=export (mfp/export.py): formats and the parity tolerance vs eager
   formats: [onnx, torchscript, export]
   atol: 1.0e-4

@@ -6,8 +6,12 @@ the heap top holds more than the trim threshold. Either way, the next forward pa
 same buffers again and touches fresh pages: one page fault per 4 KiB on first write. For this
 model that is most of what the profiler books as `aten::copy_` (the bias broadcast a Linear
 writes into its new output first) and the first add into the selective gate's
-`[B, L_q, L_k, H]` hidden tensor: at batch 32 on 2 cores, about a quarter of the forward
-(`python benchmarks/allocator.py` measures it side by side).
+`[B, L_q, L_k, H]` hidden tensor. How often that happens depends on the allocation history
+(glibc adapts its thresholds to the chunks freed so far): a process that runs batch-32 forwards
+in a loop re-faults 900-10,000 pages per forward, 2-23 ms of kernel time, and runs 0.79-0.86x as
+fast once tuned; after other batch sizes ran first it may fault none, and tuning is neutral
+(`python benchmarks/allocator.py --batch-sizes 32` and `--batch-sizes 1,32,64` show both,
+side by side with page-fault counts).
 
 `tune_malloc()` raises glibc's mmap threshold to 256 MiB (32 MiB where an older glibc caps it)
 and disables trimming, so buffers are recycled inside the heap: the steady state of a training or inference

@@ -14,8 +14,9 @@ the fused and the plain Linear path round-robin in the same loop (`mfp.model.fus
 Reported per batch size: the median over rounds of each cell's median, and the ratios to the
 plain path under glibc defaults (the code before both changes; below 1 is faster); the median
 of the per-round ratios (children that ran back to back); and, per setting, page faults and
-kernel CPU time per forward, which do not depend on how busy a shared machine is. With `--train`, forward + backward of one training step
-at batch 64 as well (`mfp.bench.train_throughput`).
+kernel CPU time per forward, which do not depend on how busy a shared machine is. With
+`--train`, forward + backward of one training step at batch 64 as well
+(`mfp.bench.train_throughput`).
 """
 
 from __future__ import annotations
@@ -126,12 +127,13 @@ def main() -> None:
     if args.train:
         d, t = med["default"]["train64"], med["tuned"]["train64"]
         print(f"train64: default {d:.1f} ms, tuned {t:.1f} ms ({t / d:.2f}x)")
-    for s in ("default", "tuned"):
-        runs = results[s]
-        print(f"{s}: page faults / forward " + ", ".join(
-            f"b{k} {statistics.median(r['faults'][k] for r in runs):.0f}" for k in runs[0]["faults"])
-              + "; kernel CPU ms / forward " + ", ".join(
-            f"b{k} {statistics.median(r['sys_ms'][k] for r in runs):.1f}" for k in runs[0]["sys_ms"]))
+    def per_batch(runs: list[dict], key: str, digits: int) -> str:
+        return ", ".join(f"b{k} {statistics.median(r[key][k] for r in runs):.{digits}f}"
+                         for k in runs[0][key])
+
+    for s, runs in results.items():
+        print(f"{s}: page faults / forward {per_batch(runs, 'faults', 0)}; "
+              f"kernel CPU ms / forward {per_batch(runs, 'sys_ms', 1)}")
     print("median of per-round ratios tuned / default (same Linear path): "
           + ", ".join(f"{k} {v:.2f}x" for k, v in paired.items()))
     print("malloc:", results["tuned"][0]["malloc"])

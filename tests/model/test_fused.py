@@ -9,10 +9,12 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from mfp.data.batch import collate_scenes
 from mfp.model import MFPNet, fused
 from mfp.model.fused import FUSED_MIN_ROWS, fused_active, linear, set_fused
 
-pytestmark = pytest.mark.skipif(not fused._ONEDNN, reason="no oneDNN linear primitive in this build")
+pytestmark = pytest.mark.skipif(not fused._ONEDNN,
+                                reason="no oneDNN linear primitive in this build")
 
 ACT = {"none": lambda y: y, "relu": F.relu, "gelu": F.gelu}
 
@@ -52,26 +54,20 @@ def test_fused_path_is_taken_only_where_it_may_be() -> None:
     assert not fused_active(big.requires_grad_())
 
 
-def test_training_step_never_calls_the_primitive(monkeypatch) -> None:
+def test_training_step_never_calls_the_primitive(scene, monkeypatch) -> None:
     """With gradients on, the fused op must not run (it has no autograd formula)."""
     def boom(*args, **kwargs):
         raise AssertionError("oneDNN primitive called while autograd records")
 
     monkeypatch.setattr(fused, "FUSED_MIN_ROWS", 1)
     net = MFPNet(hidden=16, heads=2, gate_hidden=4, ffn_mult=2, t_h=6, t_f=4, num_modes=2)
-    batch_hist = torch.randn(2, 3, 6, 4)
-    from mfp.data.batch import SceneBatch
-
-    batch = SceneBatch(hist=batch_hist, hist_mask=torch.ones(2, 3, 6, dtype=torch.bool),
-                       agent_mask=torch.ones(2, 3, dtype=torch.bool),
-                       agent_type=torch.zeros(2, 3, dtype=torch.long), origin=torch.zeros(2, 2),
-                       heading=torch.zeros(2), scene_id=[], maneuver=torch.zeros(2, dtype=torch.long))
+    batch = collate_scenes([scene(3, 6, 4), scene(2, 6, 4, seed=1)])
+    calls = []
+    real = fused._primitive
+    monkeypatch.setattr(fused, "_primitive", lambda *a: calls.append(1) or real(*a))
     with torch.inference_mode():
-        calls = []
-        real = torch.ops.mkldnn._linear_pointwise
-        monkeypatch.setattr(fused, "_primitive", lambda *a: calls.append(1) or real(*a))
         net.eval()(batch)
-        assert calls, "inference at FUSED_MIN_ROWS=1 should use the primitive"
+    assert calls, "inference at FUSED_MIN_ROWS=1 should use the primitive"
     monkeypatch.setattr(fused, "_primitive", boom)
     out = net.train()(batch)
     (out["traj"].sum() + out["vel"].sum() + out["logits"].sum()).backward()

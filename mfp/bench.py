@@ -413,19 +413,27 @@ def agent_sweep(runner: Runner, scenes: Sequence[Scene], counts: Sequence[int], 
     return {"rows": rows, "plot": str(path)}
 
 
-def _first_call(runners: dict[str, Runner], name: str, batch: SceneBatch,
-                info: dict) -> float | None:
-    """Seconds of `name`'s first call (its compile); on failure it is reported in `info` and
-    dropped, so the other runners still time."""
-    t0 = time.perf_counter()
-    try:
-        with torch.inference_mode():
-            runners[name](batch)
-    except Exception as err:  # noqa: BLE001 - report, keep timing the others
-        info[f"{name} error"] = f"{type(err).__name__}: {err}".splitlines()[0][:500]
-        runners.pop(name)
-        return None
-    return round(time.perf_counter() - t0, 1)
+# compiled runners: the first call per shape compiles; its time is reported apart, under this key,
+# and a failure is reported under the second key of `backend` in bench.json
+_COMPILED = (("model[compile]", "compile_s", "error"),
+             ("model[compile-bf16]", "compile_bf16_s", "model[compile-bf16] error"))
+
+
+def _first_calls(runners: dict[str, Runner], batch: SceneBatch, entry: dict, info: dict) -> None:
+    """Time each compiled runner's first call into `entry`; one that fails is reported in `info`
+    and dropped (also for the later batch sizes), so the other runners still time."""
+    for name, key, error_key in _COMPILED:
+        if name not in runners:
+            continue
+        t0 = time.perf_counter()
+        try:
+            with torch.inference_mode():
+                runners[name](batch)
+        except Exception as err:  # noqa: BLE001 - report, keep timing the others
+            info[error_key] = f"{type(err).__name__}: {err}".splitlines()[0][:500]
+            runners.pop(name)
+            continue
+        entry[key] = round(time.perf_counter() - t0, 1)
 
 
 # ----------------------------------------------------------------------------- entry point
@@ -490,13 +498,7 @@ def run_bench(net: nn.Module, scenes, cfg: dict, out_dir: str | Path,
         entry: dict = {"shape": list(batch.hist.shape[:2])}
         try:
             if backend == "compile":  # compile time is not latency: report it apart
-                t0 = time.perf_counter()
-                with torch.inference_mode():
-                    runners[f"model[{backend}]"](batch)
-                entry["compile_s"] = round(time.perf_counter() - t0, 1)
-                if "model[compile-bf16]" in runners:
-                    entry["compile_bf16_s"] = _first_call(runners, "model[compile-bf16]", batch,
-                                                          backend_info)
+                _first_calls(runners, batch, entry, backend_info)
             timed = time_runners(runners, batch, int(cfg["warmup"]), int(cfg["iters"]))
         except Exception as err:
             if f"model[{backend}]" not in runners or backend == "eager":
@@ -565,7 +567,7 @@ def format_table(report: dict) -> str:
     if compiles:
         shown = ", ".join(f"batch {bs}: {t:.1f} s" for bs, t in compiles.items())
         bf16 = {bs: e["compile_bf16_s"] for bs, e in report["batches"].items()
-                if e.get("compile_bf16_s") is not None}
+                if "compile_bf16_s" in e}
         if bf16:
             shown += " (bf16: " + ", ".join(f"{t:.1f} s" for t in bf16.values()) + ")"
         lines.append(f"compile time (first call per shape, not in the latencies): {shown}; "

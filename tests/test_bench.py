@@ -150,3 +150,19 @@ def test_flops_are_counted_also_where_linears_run_fused(scenes, monkeypatch) -> 
     monkeypatch.setattr(fused, "FUSED_MIN_ROWS", 1)  # every Linear takes the fused path
     assert forward_flops(net, batch) == plain > 0
     assert fused._enabled  # the counter restores the switch
+
+
+def test_compile_that_fails_on_first_call_is_reported_once(scenes, tmp_path, monkeypatch) -> None:
+    """A graph that cannot compile is dropped at the first batch size; the later ones still
+    time eager (they used to look the dropped runner up again and raise)."""
+    def broken(*args, **kwargs):
+        def call(batch):
+            raise RuntimeError("inductor cannot build this graph")
+        return call
+
+    monkeypatch.setattr(torch, "compile", broken)
+    report = run_bench(MFPNet(**SMALL), scenes, {**TINY, "backend": "compile"}, tmp_path)
+    assert "inductor cannot build" in report["backend"]["error"]
+    for entry in report["batches"].values():
+        assert "compile_s" not in entry
+        assert set(entry["timings"]) == {"model[eager]"}

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-import mfp.run
+import mfp.build
 from mfp.data.batch import Scene, collate_scenes
 from mfp.lit import NonFiniteLossError
 from mfp.model.network import MFPNet
@@ -36,7 +36,7 @@ def poison_a_scene(monkeypatch, mode: str) -> dict:
     """Batches holding one training scene give a NaN loss ("loss") or NaN gradients ("grad").
     Returns {"id": that scene's id} once the run has built its module."""
     poisoned: dict = {}
-    real_build_module = mfp.run.build_module
+    real_build_module = mfp.build.build_module
 
     def build_module(cfg, datamodule, net):
         module = real_build_module(cfg, datamodule, net)
@@ -55,7 +55,7 @@ def poison_a_scene(monkeypatch, mode: str) -> dict:
         module._losses = losses
         return module
 
-    monkeypatch.setattr(mfp.run, "build_module", build_module)
+    monkeypatch.setattr(mfp.build, "build_module", build_module)
     return poisoned
 
 

@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from mfp.callbacks import CheckpointMismatchError
+from mfp.checkpoints import CheckpointMismatchError
 from mfp.run import run
 
 from .conftest import kill_when, spawn, tiny

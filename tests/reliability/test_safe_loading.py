@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from mfp.callbacks import CheckpointMismatchError, load_checkpoint
+from mfp.checkpoints import CheckpointMismatchError, load_checkpoint
 
 REPO = Path(__file__).resolve().parents[2]
 SCANNED = ["mfp", "experiments", "benchmarks"]

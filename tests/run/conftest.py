@@ -14,7 +14,7 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import open_dict
 
 import mfp.config  # noqa: F401  (registers the schemas)
-from mfp.run import CONF_DIR
+from mfp.build import CONF_DIR
 
 REPO = Path(__file__).resolve().parents[2]
 

@@ -74,7 +74,7 @@ def test_resume_continues_from_the_saved_step(compose_cfg, tmp_path):
 
 
 def test_resume_refuses_a_checkpoint_from_other_data(compose_cfg, tmp_path):
-    from mfp.callbacks import CheckpointMismatchError
+    from mfp.checkpoints import CheckpointMismatchError
 
     out = tmp_path / "run"
     run(compose_cfg([], output=out))
@@ -84,7 +84,7 @@ def test_resume_refuses_a_checkpoint_from_other_data(compose_cfg, tmp_path):
 
 
 def test_damaged_checkpoint_is_refused_clearly(compose_cfg, tmp_path):
-    from mfp.callbacks import CheckpointMismatchError
+    from mfp.checkpoints import CheckpointMismatchError
 
     bad = tmp_path / "bad.ckpt"
     bad.write_bytes(b"not a checkpoint")

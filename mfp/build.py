@@ -1,0 +1,179 @@
+"""The only builders: config, data module, network, training module, callbacks, loggers, trainer.
+
+Every entry point goes through these: `python -m mfp.run` (Hydra's `@hydra.main`), the tasks in
+`mfp.tasks`, `benchmarks/*.py`, `experiments/` and the tests (`compose_config` composes the real
+`conf/` tree where there is no `@hydra.main`). So a network is built one way whatever the caller,
+from defaults that live once, in `conf/`.
+"""
+
+from __future__ import annotations
+
+import inspect
+import uuid
+from collections.abc import Sequence
+from pathlib import Path
+
+import hydra
+import lightning as L
+import numpy as np
+from hydra import compose, initialize_config_dir
+from hydra.core.global_hydra import GlobalHydra
+from hydra.core.hydra_config import HydraConfig
+from omegaconf import DictConfig, OmegaConf, open_dict
+from torch import nn
+
+import mfp.config  # noqa: F401  (registers the structured-config schemas)
+from mfp.callbacks import RunInfo
+from mfp.checkpoints import AtomicCheckpointIO, load_weights
+from mfp.data.cache import cache_dir
+from mfp.data.corruption import Corruption
+from mfp.data.datamodule import TrajectoryDataModule
+
+__all__ = ["CONF_DIR", "compose_config", "build_datamodule", "build_net", "build_module",
+           "build_callbacks", "build_loggers", "build_trainer", "load_weights", "cache_keys"]
+
+CONF_DIR = str(Path(__file__).resolve().parent.parent / "conf")
+
+
+def compose_config(overrides: Sequence[str] = (), config_name: str = "config") -> DictConfig:
+    """The config `python -m mfp.run OVERRIDES` would run with, composed from `conf/`.
+
+    `paths.output_dir` is the run directory Hydra would have made (`hydra.run.dir`) unless an
+    override sets it; the `hydra` node itself is dropped, as a task never sees it.
+    """
+    if GlobalHydra.instance().is_initialized():
+        GlobalHydra.instance().clear()
+    try:
+        with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
+            cfg = compose(config_name=config_name, overrides=list(overrides),
+                          return_hydra_config=True)
+    finally:
+        GlobalHydra.instance().clear()
+    with open_dict(cfg):
+        cfg.hydra.runtime.output_dir = str(cfg.hydra.run.dir)
+        HydraConfig().set_config(cfg)  # resolves `${hydra:...}` as in a real run
+        if "paths" in cfg:
+            cfg.paths.output_dir = str(cfg.paths.output_dir)
+        del cfg["hydra"]
+    return cfg
+
+
+def build_corruption(cfg: DictConfig, dt: float) -> Corruption | None:
+    """`eval.corruption` as the evaluation loaders' collate, or None when it is off."""
+    spec = (cfg.get("eval") or {}).get("corruption")
+    if not spec:
+        return None
+    corruption = Corruption(dt=dt, **OmegaConf.to_container(spec, resolve=True))
+    return corruption if corruption.active else None
+
+
+def build_datamodule(cfg: DictConfig) -> TrajectoryDataModule:
+    """`cfg.data` instantiated, with `eval.corruption` on its evaluation loaders (not set up)."""
+    datamodule = hydra.utils.instantiate(cfg.data, _recursive_=True)
+    datamodule.corruption = build_corruption(cfg, datamodule.timing.dt)
+    return datamodule
+
+
+def _accepted(target: str, values: dict) -> dict:
+    """The subset of `values` that the class named by `target` accepts as keyword arguments."""
+    cls = hydra.utils.get_class(target)
+    params = inspect.signature(cls.__init__).parameters
+    if any(p.kind == p.VAR_KEYWORD for p in params.values()):
+        return values
+    return {k: v for k, v in values.items() if k in params}
+
+
+def build_net(cfg: DictConfig, datamodule: TrajectoryDataModule) -> nn.Module:
+    """`cfg.model.net` instantiated, with the data set's timing and mode count filled in.
+
+    T_h and T_f always come from the data (a network of other lengths could not read its
+    batches); K and dt only where the net config leaves them out.
+    """
+    net_cfg = OmegaConf.to_container(cfg.model.net, resolve=True, enum_to_str=True)
+    tm = datamodule.timing
+    data_args = {"t_h": tm.t_hist, "t_f": tm.t_fut, "num_modes": datamodule.num_modes, "dt": tm.dt}
+    net_cfg.update({k: v for k, v in _accepted(net_cfg["_target_"], data_args).items()
+                    if k not in net_cfg or k in ("t_h", "t_f")})
+    return hydra.utils.instantiate(net_cfg)
+
+
+def _future_scale(datamodule: TrajectoryDataModule) -> list[float]:
+    """Per-axis std of the targets' future positions in the training split (patch-loss scale)."""
+    ds = datamodule.datasets.get("train")
+    if ds is None or not ds.has_future:
+        return [1.0, 1.0]
+    rows = ds.offsets[:-1]  # the target is the first agent of each scene
+    fut = np.asarray(ds.arrays["fut"][rows], np.float64)
+    mask = np.asarray(ds.arrays["fut_mask"][rows], bool)
+    std = fut[mask].std(axis=0)
+    return [float(max(s, 1e-3)) for s in std]
+
+
+def build_module(cfg: DictConfig, datamodule: TrajectoryDataModule, net: nn.Module):
+    """The training module of `cfg.model` around `net`, with its loss (`scale: auto` is the
+    training split's future std, so the data module must be set up for fit)."""
+    loss_cfg = OmegaConf.to_container(cfg.model.loss, resolve=True)
+    if loss_cfg.get("scale") == "auto":
+        loss_cfg["scale"] = _future_scale(datamodule)
+    if loss_cfg.get("dt") is None:  # absent or null: the data set's step
+        loss_cfg["dt"] = datamodule.timing.dt
+    loss = hydra.utils.instantiate(loss_cfg)
+    module_cfg = OmegaConf.to_container(cfg.model, resolve=True, enum_to_str=True)
+    module_cfg.pop("net"), module_cfg.pop("loss")
+    cls = hydra.utils.get_class(module_cfg.pop("_target_"))
+    return cls(net=net, loss=loss, convention=datamodule.convention, ks=list(datamodule.ks),
+               skip_nonfinite=bool(cfg.trainer.get("skip_nonfinite", False)), **module_cfg)
+
+
+def cache_keys(datamodule: TrajectoryDataModule) -> dict[str, str]:
+    """{split: cache key} for the splits the data module serves."""
+    keys = {}
+    for split in datamodule._configured():
+        _, key = cache_dir(datamodule.cache_root, datamodule.source, split)
+        keys[split] = key
+    return keys
+
+
+def build_callbacks(cfg: DictConfig, run_info: dict) -> list[L.Callback]:
+    """`cfg.callbacks` instantiated (null entries left out), plus `RunInfo(run_info)`."""
+    callbacks = [hydra.utils.instantiate(c) for c in (cfg.get("callbacks") or {}).values()
+                 if c is not None and "_target_" in c]
+    callbacks.append(RunInfo(run_info))
+    return callbacks
+
+
+def build_loggers(cfg: DictConfig, out: Path, resume_id: str | None = None) -> list:
+    """`cfg.logger` instantiated; a wandb run resumes `resume_id` (the checkpoint's) or keeps
+    one id per run directory."""
+    loggers = []
+    for name, lg in (cfg.get("logger") or {}).items():
+        if lg is None or "_target_" not in lg:
+            continue
+        kwargs = {}
+        if name == "wandb":
+            kwargs["id"] = lg.get("id") or resume_id or _wandb_id(out)
+            kwargs["resume"] = "allow"
+        loggers.append(hydra.utils.instantiate(lg, **kwargs))
+    return loggers
+
+
+def _wandb_id(out: Path) -> str:
+    """A unique run id per job, remembered in the run directory so a resume reuses it."""
+    path = out / "wandb_id.txt"
+    if path.exists():
+        return path.read_text().strip()
+    run_id = uuid.uuid4().hex[:12]
+    out.mkdir(parents=True, exist_ok=True)
+    path.write_text(run_id)
+    return run_id
+
+
+def build_trainer(cfg: DictConfig, callbacks: list, loggers: list) -> L.Trainer:
+    """`cfg.trainer` instantiated, writing checkpoints atomically unless a plugin says otherwise."""
+    trainer_cfg = OmegaConf.to_container(cfg.trainer, resolve=True)
+    trainer_cfg.pop("skip_nonfinite", None)  # mfp's own key, read by build_module
+    plugins = list(trainer_cfg.pop("plugins", None) or [])
+    if not any("CheckpointIO" in str(p) for p in plugins):
+        plugins.append(AtomicCheckpointIO())  # a kill never leaves a half-written last.ckpt
+    return hydra.utils.instantiate(trainer_cfg, callbacks=callbacks, logger=loggers or False,
+                                   plugins=plugins)

@@ -15,17 +15,17 @@ Batch (B) and agent (A) axes are dynamic in every file. `run_export` writes
     export.json       the parity report: max |exported - eager| per output and file, on padded
                       batches of real scenes of a shape different from the one traced
 
-and fails (`ExportParityError`) when a file differs from eager by more than `cfg["atol"]`
-(1e-4 by default). `onnx` / `onnxruntime` / `onnxscript` are the optional extra `export`
-(`pip install -e .[export]`); without them ONNX is reported as skipped with the reason.
+and fails (`ExportParityError`) when a file differs from eager by more than `export.atol`.
+`onnx` / `onnxruntime` / `onnxscript` are the optional extra `export` (`pip install -e .[export]`);
+without them ONNX is reported as skipped with the reason. `run_export` takes a built network and
+scenes; building them from a config is `mfp.tasks.export`'s job.
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import torch
@@ -34,6 +34,9 @@ from torch import Tensor, nn
 from mfp.data.batch import Scene, SceneBatch, collate_scenes
 
 INPUT_NAMES = ("hist", "hist_mask", "agent_mask", "agent_type")
+# scenes in the batch the exporters trace: two, so no size-1 axis gets specialised
+EXAMPLE_SCENES = 2
+FORMATS = ("onnx", "torchscript", "export")  # run_export's files: model.onnx, model.ts, model.pt2
 OUTPUT_NAMES = ("traj", "vel", "logits")
 
 
@@ -190,20 +193,25 @@ def parity_batches(scenes: Sequence[Scene], sizes: Sequence[int] = (5, 3)) -> li
     return batches
 
 
-def run_export(net: nn.Module, scenes, cfg: dict, out_dir: str | Path) -> dict:
+def run_export(net: nn.Module, scenes, cfg: Mapping, out_dir: str | Path) -> dict:
     """Export `net` to the formats in `cfg["formats"]` and check parity on real scenes.
 
-    cfg keys (all optional): formats (default ["onnx", "torchscript", "export"]), atol (1e-4),
-    opset (18), example_scenes (scenes in the traced example batch, 2).
-    Returns the parity report, also written to `out_dir/export.json`.
+    cfg: the `export` block of the composed config as a plain dict (`formats`, `atol`,
+    `opset`; no defaults here). Returns the parity report, also written to
+    `out_dir/export.json`; raises `ExportParityError` when a file is off by more than `atol`.
     """
+    missing = [k for k in ("formats", "atol", "opset") if k not in cfg]
+    if missing:
+        raise ValueError(f"export config lacks {missing}: pass the `export` block of the composed "
+                         "config (conf/config.yaml)")
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     scenes = list(scenes) if not isinstance(scenes, list) else scenes
-    formats = list(cfg.get("formats", ["onnx", "torchscript", "export"]))
-    atol = float(cfg.get("atol", 1e-4))
+    formats, atol, opset = list(cfg["formats"]), float(cfg["atol"]), int(cfg["opset"])
+    if unknown := [f for f in formats if f not in FORMATS]:
+        raise ValueError(f"export.formats: {unknown} not among {list(FORMATS)}")
     net = net.eval()
-    example = collate_scenes(scenes[: int(cfg.get("example_scenes", 2))])
+    example = collate_scenes(scenes[:EXAMPLE_SCENES])
     checks = parity_batches(scenes)
     with torch.inference_mode():
         eager = [net(b) for b in checks]
@@ -213,9 +221,8 @@ def run_export(net: nn.Module, scenes, cfg: dict, out_dir: str | Path) -> dict:
     # one torch.export trace serves both the .pt2 file and the ONNX exporter
     program = trace_program(net, example) if {"onnx", "export"} & set(formats) else None
     writers = {
-        "onnx": ("model.onnx", lambda p: export_onnx(net, example, p, int(cfg.get("opset", 18)),
-                                                     program),
-                 lambda p: OnnxRunner(p, cfg.get("threads"))),
+        "onnx": ("model.onnx", lambda p: export_onnx(net, example, p, opset, program),
+                 OnnxRunner),
         "torchscript": ("model.ts", lambda p: export_torchscript(net, example, p),
                         lambda p: ModuleRunner(torch.jit.load(str(p)))),
         "export": ("model.pt2", lambda p: export_program(net, example, p, program),
@@ -223,8 +230,6 @@ def run_export(net: nn.Module, scenes, cfg: dict, out_dir: str | Path) -> dict:
     }
     failed = []
     for fmt in formats:
-        if fmt not in writers:
-            raise ValueError(f"export format {fmt!r} is not one of {list(writers)}")
         name, write, load = writers[fmt]
         if fmt == "onnx" and (reason := onnx_available()) is not None:
             report["files"][fmt] = {"skipped": reason}
@@ -247,24 +252,3 @@ def run_export(net: nn.Module, scenes, cfg: dict, out_dir: str | Path) -> dict:
         raise ExportParityError(f"exports differ from eager by more than {atol}: "
                                 f"{', '.join(failed)}; see {out_dir / 'export.json'}")
     return report
-
-
-def main(argv: Sequence[str] | None = None) -> dict:
-    from mfp.bench import add_model_args, build_net, load_scenes, source_kwargs
-
-    parser = argparse.ArgumentParser(prog="python -m mfp.export", description=__doc__.splitlines()[0])
-    add_model_args(parser)
-    parser.add_argument("--formats", default="onnx,torchscript,export")
-    parser.add_argument("--atol", type=float, default=1e-4)
-    parser.add_argument("--out", default="outputs/export")
-    args = parser.parse_args(argv)
-    torch.manual_seed(args.seed)
-    net = build_net(args)
-    scenes = load_scenes(args.source, args.num_scenes, root=args.root, split=args.split,
-                         **source_kwargs(args))
-    return run_export(net, scenes, {"formats": args.formats.split(","), "atol": args.atol},
-                      args.out)
-
-
-if __name__ == "__main__":
-    main()

@@ -19,12 +19,13 @@ CHILD = r"""
 import json, resource, sys, torch
 from mfp.runtime import tune_malloc
 state = tune_malloc() if sys.argv[1] == "tuned" else {"tuned": False}
-from mfp.bench import load_scenes, make_batch
+from mfp.bench.scenes import make_batch
+from mfp.data.sources.synthetic import SyntheticSource
 from mfp.model import MFPNet
 torch.set_num_threads(1)
 torch.manual_seed(0)
 net = MFPNet(dropout=0.0).eval()
-batch = make_batch(load_scenes("synthetic", 32), 32)
+batch = make_batch(SyntheticSource(num_scenes={"val": 32}).load_unit("val", 0), 32)
 with torch.inference_mode():
     for _ in range(3):
         net(batch)

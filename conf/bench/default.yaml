@@ -1,4 +1,4 @@
-# Latency / throughput protocol of `task=bench` (mfp/bench.py; see its docstring).
+# Latency / throughput protocol of `task=bench` (mfp/bench/, see its docstring; wired by mfp/tasks/bench.py).
 backend: eager            # eager | compile (torch.compile, inductor) | onnxruntime (runs model.onnx)
 threads: 2                # torch.set_num_threads (and onnxruntime intra-op threads)
 warmup: 10                # untimed forwards per batch size
@@ -10,13 +10,16 @@ sweep_iters: 30
 train: false              # also forward+backward throughput at train_batch
 train_batch: 64
 train_iters: 20
-train_dt: 0.1             # seconds per future step for the loss's velocity term (Argoverse)
+train_dt: null            # seconds per future step for the loss's velocity term (null: the data set's step)
 bf16: false               # also eager under CPU bf16 autocast: speed-up and minADE/minFDE effect
 onnx_path: null           # onnxruntime backend: an existing model.onnx (null: export one first)
 compile_mode: null        # torch.compile mode (null, max-autotune-no-cudagraphs, ...): its inductor options
 compile_freezing: false   # inductor freezing: weights constant-folded, linears prepacked for oneDNN (inference only; ~neutral here)
 compile_cpp_wrapper: true  # inductor cpp_wrapper: the compiled graph is launched from C++, not Python (faster calls)
 onnx_spinning: false      # onnxruntime intra-op threads spin while idle (lower latency, but steals a shared CPU)
+compare: []               # experiment overlays timed beside the model, e.g. [attention_dense, attention_sparse]
+                          # (their model.net changes applied to this run's network; random weights)
+# variants: absent by default; `+bench.variants={name: {net overrides}}` times ad-hoc settings too
 scenes:
-  split: val              # split of the configured data set the scenes come from
+  split: val              # split of the configured data set the scenes come from (train | val | test)
   num_scenes: 512

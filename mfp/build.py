@@ -15,7 +15,6 @@ from pathlib import Path
 
 import hydra
 import lightning as L
-import numpy as np
 from hydra import compose, initialize_config_dir
 from hydra.core.global_hydra import GlobalHydra
 from hydra.core.hydra_config import HydraConfig
@@ -25,12 +24,11 @@ from torch import nn
 import mfp.config  # noqa: F401  (registers the structured-config schemas)
 from mfp.callbacks import RunInfo
 from mfp.checkpoints import AtomicCheckpointIO, load_weights
-from mfp.data.cache import cache_dir
 from mfp.data.corruption import Corruption
 from mfp.data.datamodule import TrajectoryDataModule
 
 __all__ = ["CONF_DIR", "compose_config", "build_datamodule", "build_net", "build_module",
-           "build_callbacks", "build_loggers", "build_trainer", "load_weights", "cache_keys"]
+           "build_callbacks", "build_loggers", "build_trainer", "load_weights"]
 
 CONF_DIR = str(Path(__file__).resolve().parent.parent / "conf")
 
@@ -68,10 +66,11 @@ def build_corruption(cfg: DictConfig, dt: float) -> Corruption | None:
 
 
 def build_datamodule(cfg: DictConfig) -> TrajectoryDataModule:
-    """`cfg.data` instantiated, with `eval.corruption` on its evaluation loaders (not set up)."""
-    datamodule = hydra.utils.instantiate(cfg.data, _recursive_=True)
-    datamodule.corruption = build_corruption(cfg, datamodule.timing.dt)
-    return datamodule
+    """`cfg.data` instantiated (not yet prepared or set up), with `eval.corruption` on its
+    evaluation loaders."""
+    source = hydra.utils.instantiate(cfg.data.source)
+    return hydra.utils.instantiate(cfg.data, source=source,
+                                   corruption=build_corruption(cfg, source.timing.dt))
 
 
 def _accepted(target: str, values: dict) -> dict:
@@ -97,24 +96,14 @@ def build_net(cfg: DictConfig, datamodule: TrajectoryDataModule) -> nn.Module:
     return hydra.utils.instantiate(net_cfg)
 
 
-def _future_scale(datamodule: TrajectoryDataModule) -> list[float]:
-    """Per-axis std of the targets' future positions in the training split (patch-loss scale)."""
-    ds = datamodule.datasets.get("train")
-    if ds is None or not ds.has_future:
-        return [1.0, 1.0]
-    rows = ds.offsets[:-1]  # the target is the first agent of each scene
-    fut = np.asarray(ds.arrays["fut"][rows], np.float64)
-    mask = np.asarray(ds.arrays["fut_mask"][rows], bool)
-    std = fut[mask].std(axis=0)
-    return [float(max(s, 1e-3)) for s in std]
-
-
 def build_module(cfg: DictConfig, datamodule: TrajectoryDataModule, net: nn.Module):
     """The training module of `cfg.model` around `net`, with its loss (`scale: auto` is the
     training split's future std, so the data module must be set up for fit)."""
     loss_cfg = OmegaConf.to_container(cfg.model.loss, resolve=True)
-    if loss_cfg.get("scale") == "auto":
-        loss_cfg["scale"] = _future_scale(datamodule)
+    if loss_cfg.get("scale") == "auto":  # the training split's future spread, unit where none
+        train = datamodule.datasets.get("train")
+        std = train.future_std() if train is not None else None
+        loss_cfg["scale"] = list(std) if std is not None else [1.0, 1.0]
     if loss_cfg.get("dt") is None:  # absent or null: the data set's step
         loss_cfg["dt"] = datamodule.timing.dt
     loss = hydra.utils.instantiate(loss_cfg)
@@ -123,15 +112,6 @@ def build_module(cfg: DictConfig, datamodule: TrajectoryDataModule, net: nn.Modu
     cls = hydra.utils.get_class(module_cfg.pop("_target_"))
     return cls(net=net, loss=loss, convention=datamodule.convention, ks=list(datamodule.ks),
                skip_nonfinite=bool(cfg.trainer.get("skip_nonfinite", False)), **module_cfg)
-
-
-def cache_keys(datamodule: TrajectoryDataModule) -> dict[str, str]:
-    """{split: cache key} for the splits the data module serves."""
-    keys = {}
-    for split in datamodule._configured():
-        _, key = cache_dir(datamodule.cache_root, datamodule.source, split)
-        keys[split] = key
-    return keys
 
 
 def build_callbacks(cfg: DictConfig, run_info: dict) -> list[L.Callback]:

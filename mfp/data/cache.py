@@ -302,10 +302,8 @@ def _assemble(work: Path, shards: list[str], final: Path, key: str, source, spli
     }
     # Inputs a reader skipped (data.on_error=skip): listed with their reasons so nothing is
     # dropped silently; `skip_report` also logs a one-line summary at the end of the build.
-    report = getattr(source, "skip_report", None)
-    if callable(report):
-        skipped = report(split)
-        manifest["skipped"] = {"count": len(skipped), "files": skipped}
+    skipped = source.skip_report(split)
+    manifest["skipped"] = {"count": len(skipped), "files": skipped}
     with open(tmp / "manifest.json", "w") as f:
         json.dump(manifest, f, indent=1, default=str)
         f.flush()
@@ -377,6 +375,17 @@ class CachedScenes(torch.utils.data.Dataset):
     @property
     def counts(self) -> np.ndarray:
         return np.diff(self.offsets)
+
+    def future_std(self, floor: float = 1e-3) -> tuple[float, float] | None:
+        """Per-axis std (x, y) of the targets' valid future positions, at least `floor`; None
+        for a split without futures. The patch loss's `scale: auto` (mfp/losses.py)."""
+        if not self.has_future:
+            return None
+        rows = self.offsets[:-1]  # the target is the first agent of each scene
+        fut = np.asarray(self.arrays["fut"][rows], np.float64)
+        mask = np.asarray(self.arrays["fut_mask"][rows], bool)
+        std = fut[mask].std(axis=0)
+        return float(max(std[0], floor)), float(max(std[1], floor))
 
     def __getitem__(self, i: int) -> Scene:
         if not -len(self) <= i < len(self):

@@ -30,6 +30,7 @@ from torch.utils.data import DataLoader
 
 from mfp.data.batch import SceneBatch, collate_scenes
 from mfp.data.cache import CachedScenes, build_cache, cache_dir, check_cache
+from mfp.data.corruption import Corruption
 from mfp.data.sources.base import SceneSource
 
 log = logging.getLogger(__name__)
@@ -172,6 +173,8 @@ class TrajectoryDataModule(L.LightningDataModule):
             handed to the source the same way.
         bucket_by_size: batch scenes of similar agent counts together (much less padding).
         seed: seed of the training order.
+        corruption: corrupts the histories of val/test/predict batches (`eval.corruption`);
+            never applied to training batches.
     """
 
     def __init__(self, source: SceneSource, cache_dir: str | os.PathLike = "data/cache",
@@ -182,7 +185,8 @@ class TrajectoryDataModule(L.LightningDataModule):
                  convention: str = "argoverse", ks: tuple[int, ...] = (6,), num_modes: int | None = None,
                  main_metric: str | None = None, root: str | os.PathLike | None = None,
                  fold: str | None = None,
-                 bucket_by_size: bool = True, seed: int = 0):
+                 bucket_by_size: bool = True, seed: int = 0,
+                 corruption: Corruption | None = None):
         super().__init__()
         self.bucket_by_size = bool(bucket_by_size)
         self.seed = int(seed)
@@ -211,26 +215,28 @@ class TrajectoryDataModule(L.LightningDataModule):
         self.datasets: dict[str, CachedScenes] = {}
         self.train_sampler: SizeBucketBatchSampler | None = None
         self._resume: dict | None = None
-        self.corruption = None  # mfp.data.corruption.Corruption for val/test/predict, set by run
+        self.corruption = corruption if corruption is not None and corruption.active else None
 
     @property
     def timing(self):
         return self.source.timing
 
-    def _configured(self) -> list[str]:
+    def source_splits(self) -> list[str]:
         """Distinct source splits that this data module serves and the source defines."""
-        available = getattr(self.source, "configs", None)
+        available = self.source.splits()
         names = []
         for split in self.splits.values():
-            if split is None or split in names:
-                continue
-            if available is not None and split not in available:
-                continue
-            names.append(split)
+            if split is not None and split not in names and split in available:
+                names.append(split)
         return names
 
+    def cache_keys(self) -> dict[str, str]:
+        """{split: cache key} of the splits it serves: what a checkpoint records of its data."""
+        return {split: cache_dir(self.cache_root, self.source, split)[1]
+                for split in self.source_splits()}
+
     def prepare_data(self) -> None:
-        for split in self._configured():
+        for split in self.source_splits():
             build_cache(self.source, split, self.cache_root, num_workers=self.preprocess_workers,
                         progress=self.progress, verify=self.verify)
 
@@ -261,7 +267,7 @@ class TrajectoryDataModule(L.LightningDataModule):
         self.dataset(role)
         train = role == "train"
         collate = RandomRotation() if (train and self.augment_rotation) else collate_scenes
-        if not train and self.corruption is not None and self.corruption.active:
+        if not train and self.corruption is not None:
             collate = self.corruption  # evaluation under corrupted histories (eval.corruption)
         ds = self.datasets[role]
         batch_size = self.batch_size if train else self.eval_batch_size

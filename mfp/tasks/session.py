@@ -90,7 +90,7 @@ def session(cfg: DictConfig, out: Path, record: RunRecord, stage: str | None) ->
     net = build.build_net(cfg, datamodule)
     module = build.build_module(cfg, datamodule, net)
     run_info = {"config": OmegaConf.to_yaml(cfg, resolve=True), "git_revision": git_revision(),
-                "cache_keys": build.cache_keys(datamodule), "run_name": cfg.run_name}
+                "cache_keys": datamodule.cache_keys(), "run_name": cfg.run_name}
     _record_provenance(record, datamodule, net, run_info)
     ckpt = resolve_checkpoint(cfg.get("ckpt_path"), out)
     resume_info = check_checkpoint(ckpt, run_info, module) if ckpt is not None else {}

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import os
 from abc import ABC, abstractmethod
-from collections.abc import Hashable, Sequence
+from collections.abc import Hashable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -31,6 +31,9 @@ class SceneSource(ABC):
 
     name: str = "source"
     timing: Timing
+    # {split name: that split's settings or input files}; None: a source that serves the
+    # standard splits and takes any split name
+    configs: Mapping[str, object] | None = None
 
     @abstractmethod
     def work_units(self, split: str) -> Sequence[Hashable]:
@@ -47,6 +50,16 @@ class SceneSource(ABC):
     def has_future(self, split: str) -> bool:
         """False for splits that ship without ground truth (benchmark test sets)."""
         return True
+
+    def splits(self) -> tuple[str, ...]:
+        """The split names this source defines (the data module serves only these of its
+        `splits`): the keys of `configs`, or train, val and test."""
+        return tuple(self.configs) if self.configs is not None else ("train", "val", "test")
+
+    def skip_report(self, split: str) -> list[dict]:
+        """The inputs a build of `split` left out (`on_error=skip`), one dict with the file and
+        the reason per input; the cache manifest lists them. None by default."""
+        return []
 
 
 def file_list_fingerprint(paths: Sequence[str | os.PathLike]) -> list[list]:

@@ -30,6 +30,7 @@ bench: install
 
 lint: install
 	$(BIN)/ruff check mfp tests benchmarks experiments
+	$(BIN)/lint-imports
 
 clean:
 	rm -rf data/cache logs outputs multirun .pytest_cache .ruff_cache

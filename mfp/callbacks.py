@@ -53,7 +53,7 @@ class PlotValidationScenes(L.Callback):
         ds = getattr(dm, "datasets", {}).get("val") if dm is not None else None
         if ds is None or len(ds) == 0:
             return
-        from mfp import viz
+        from mfp import viz  # matplotlib: loaded once plotting starts, not by every run
 
         if self.indices is None:
             self.indices = viz.choose_examples(ds, self.num_scenes, seed=self.seed)

@@ -224,7 +224,7 @@ def _build(source, split, final: Path, key: str, num_workers: int, progress: boo
 
 
 def _progress(total: int, done: int, desc: str, enabled: bool):
-    from tqdm.auto import tqdm
+    from tqdm.auto import tqdm  # a progress bar only when one is shown
 
     return tqdm(total=total, initial=done, desc=desc, unit="unit", leave=False,
                 disable=True if not enabled else None)  # None: off when not a terminal

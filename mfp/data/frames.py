@@ -19,6 +19,7 @@ coordinates (Argoverse x, y are up to ~5e3 m; float32 alone would lose millimetr
 from __future__ import annotations
 
 import numpy as np
+import torch
 
 
 def rotation_matrix(theta: np.ndarray | float) -> np.ndarray:
@@ -81,8 +82,6 @@ def to_global_frame_batch(points, origin, heading):
     Computed in float64 (origin and heading are stored in float64 in a SceneBatch) and returned
     in float64, since global coordinates are large.
     """
-    import torch
-
     pts = points.to(torch.float64)
     c, s = torch.cos(heading.to(torch.float64)), torch.sin(heading.to(torch.float64))
     shape = (pts.shape[0],) + (1,) * (pts.dim() - 2)

@@ -149,7 +149,7 @@ def write_av2_parquet(path: str | os.PathLike, scene_ids: Sequence[str], traj, p
 
     Scene ids are `<scenario_id>/<track_id>`; pass `track_ids` when the ids are plain scenario ids.
     """
-    import pyarrow as pa
+    import pyarrow as pa  # only AV2 submissions need pyarrow; a slow import for everyone else
     import pyarrow.parquet as pq
 
     ids, traj, probs = _as_arrays(scene_ids, traj, probs, 60, "Argoverse 2")
@@ -181,7 +181,7 @@ def write_av2_parquet(path: str | os.PathLike, scene_ids: Sequence[str], traj, p
 
 def read_av2_parquet(path: str | os.PathLike) -> dict[str, dict[str, tuple[np.ndarray, np.ndarray]]]:
     """{scenario_id: {track_id: (traj [K, 60, 2], probs [K])}}, modes in file order."""
-    import pyarrow.parquet as pq
+    import pyarrow.parquet as pq  # only AV2 submissions need pyarrow
 
     table = pq.read_table(path)
     missing = [c for c in AV2_COLUMNS if c not in table.column_names]

@@ -47,7 +47,7 @@ READER_VERSION = 2  # 2: scenes carry heading-change manoeuvre labels (mfp.data.
 
 
 def _is_number(t) -> bool:
-    import pyarrow as pa
+    import pyarrow as pa  # loaded by the AV2 reader only: a slow import for the other sources
 
     return pa.types.is_floating(t) or pa.types.is_integer(t)
 
@@ -60,7 +60,7 @@ def _fix(path) -> str:
 def read_scenario(path: str | os.PathLike, timing: Timing, labeled: bool, radius: float | None,
                   max_neighbors: int | None, heading_min_dist: float = 0.5) -> Scene:
     """One scenario parquet -> the focal track's scene; `InputError` on bad input."""
-    import pyarrow as pa
+    import pyarrow as pa  # loaded by the AV2 reader only (see _is_number)
     import pyarrow.compute as pc
     import pyarrow.parquet as pq
 

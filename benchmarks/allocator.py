@@ -3,20 +3,24 @@
 (`mfp.model.fused`).
 
     python benchmarks/allocator.py                                  # synthetic scenes
-    python benchmarks/allocator.py --source data/cache/argoverse-val-<hash> --rounds 6
-    python benchmarks/allocator.py --ckpt path/to/last.ckpt --train # + forward/backward
+    python benchmarks/allocator.py data=av1_real data.root=PATH --rounds 6
+    python benchmarks/allocator.py +experiment=attention_dense --ckpt path/to/last.ckpt --train
+
+Positional arguments are Hydra overrides of `python -m mfp.run` (the network and the data set's
+validation scenes are built from them with mfp.build, as task=bench builds them); the flags say
+what to measure.
 
 The allocator is a process-wide setting (and glibc cannot return to its adaptive default once
 tuned), so the two settings cannot share a process. Instead each round starts one child process
 per setting, in alternating order, and each child times the eager forward at every batch size
-with the bench's protocol (`mfp.bench.time_runners`: warm-up, then timed forwards, median),
+with the bench's protocol (`mfp.bench.timing.time_runners`: warm-up, then timed forwards, median),
 the fused and the plain Linear path round-robin in the same loop (`mfp.model.fused.set_fused`).
 Reported per batch size: the median over rounds of each cell's median, and the ratios to the
 plain path under glibc defaults (the code before both changes; below 1 is faster); the median
 of the per-round ratios (children that ran back to back); and, per setting, page faults and
 kernel CPU time per forward, which do not depend on how busy a shared machine is. With
 `--train`, forward + backward of one training step at batch 64 as well
-(`mfp.bench.train_throughput`).
+(`mfp.bench.probes.train_throughput`).
 """
 
 from __future__ import annotations
@@ -30,27 +34,28 @@ import sys
 
 
 def child(args: argparse.Namespace) -> dict:
+    # torch and mfp load in the children only: the parent just launches and summarises them
     import torch
 
-    from mfp.bench import (
-        build_net,
-        eager_runner,
-        load_scenes,
-        make_batch,
-        scenes_with_agents,
-        source_kwargs,
-        time_runners,
-        train_throughput,
-    )
+    from mfp.bench.backends import eager_runner
+    from mfp.bench.probes import train_throughput
+    from mfp.bench.scenes import make_batch, scenes_with_agents
+    from mfp.bench.timing import time_runners
+    from mfp.build import build_datamodule, build_net, compose_config, load_weights
     from mfp.model.fused import set_fused
     from mfp.runtime import tune_malloc
 
     state = tune_malloc() if args.setting == "tuned" else {"tuned": False}
     torch.set_num_threads(args.threads)
-    torch.manual_seed(args.seed)
-    net = build_net(args)
-    scenes = scenes_with_agents(load_scenes(args.source, args.num_scenes, root=args.root,
-                                            split=args.split, **source_kwargs(args)), args.agents)
+    cfg = compose_config(args.overrides)
+    torch.manual_seed(int(cfg.seed))
+    datamodule = build_datamodule(cfg)
+    net = build_net(cfg, datamodule).eval()
+    if args.ckpt:
+        load_weights(net, args.ckpt)
+    val = datamodule.dataset("val")
+    scenes = scenes_with_agents([val[i] for i in range(min(len(val), args.num_scenes))],
+                                args.agents)
     out: dict = {"setting": args.setting, "malloc": state, "ms": {}, "faults": {}, "sys_ms": {}}
 
     def runner(fused: bool):
@@ -78,16 +83,17 @@ def child(args: argparse.Namespace) -> dict:
         out["faults"][str(size)] = (after.ru_minflt - before.ru_minflt) / args.iters
         out["sys_ms"][str(size)] = (after.ru_stime - before.ru_stime) * 1e3 / args.iters
     if args.train:  # training never takes the fused path (autograd records)
-        train = train_throughput(net, make_batch(scenes, 64), iters=args.train_iters)
+        train = train_throughput(net, make_batch(scenes, 64), iters=args.train_iters,
+                                 dt=datamodule.timing.dt)
         out["ms"]["train64"] = train["median_ms"]
     return out
 
 
 def main() -> None:
-    from mfp.bench import add_model_args
-
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    add_model_args(ap)
+    ap.add_argument("overrides", nargs="*", help="Hydra overrides of the model and data config")
+    ap.add_argument("--ckpt", default=None, help="weights to time (random otherwise)")
+    ap.add_argument("--num-scenes", type=int, default=512, help="validation scenes used")
     ap.add_argument("--rounds", type=int, default=4)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--agents", type=int, default=17)

@@ -3,8 +3,9 @@
     python benchmarks/loader.py                      # throughput: 10,000 cached scenes, batch 64
     python benchmarks/loader.py --memory 200000      # + worker memory on a 200,000-scene cache
 
-Throughput iterates a shuffled 10,000-scene synthetic cache through the DataLoader in the main
-process (num_workers=0), collate included, and reports the median of 5 epochs in scenes/s.
+Throughput iterates a shuffled 10,000-scene synthetic cache through the training DataLoader of
+the default data config (mfp.build: the data module `python -m mfp.run` trains with, in the main
+process, collate included) and reports the median of 5 epochs in scenes/s.
 
 The memory check builds (once, under --cache) a large synthetic cache, then iterates a sample of
 it in 2 DataLoader workers and reports, per worker, its resident set (RSS), the part of it that
@@ -23,16 +24,18 @@ from pathlib import Path
 
 import torch
 
+from mfp.build import build_datamodule, compose_config
 from mfp.data.cache import CachedScenes, build_cache
-from mfp.data.datamodule import TrajectoryDataModule
 from mfp.data.sources.synthetic import SyntheticSource
 
 
 def throughput(cache_root: Path, scenes: int = 10_000, batch: int = 64, epochs: int = 5) -> dict:
-    src = SyntheticSource(num_scenes={"train": scenes}, seed=0)
-    dm = TrajectoryDataModule(src, cache_dir=cache_root, batch_size=batch, progress=False,
-                              splits={"train": "train", "val": None, "test": None, "predict": None},
-                              preprocess_workers=2)
+    cfg = compose_config([f"data.source.num_scenes.train={scenes}", f"data.batch_size={batch}",
+                          f"paths.cache_dir={cache_root}", "data.num_workers=0",
+                          "+data.progress=false",
+                          # only the training split is built and read
+                          "+data.splits={val: null, test: null, predict: null}"])
+    dm = build_datamodule(cfg)
     dm.prepare_data()
     dm.setup("fit")
     rates = []

@@ -47,6 +47,8 @@ class BenchSummary(TypedDict):
     load_avg: float | None
     latency_ms: dict[str, dict[str, float]]  # {runner: {batch size: median ms}}
     main_runner: str              # `model[<backend>]`
+    iters: int | None             # timed forwards per batch size (bench.iters)
+    warmup: int | None            # untimed forwards before them (bench.warmup)
 
 
 class Job(TypedDict):
@@ -266,7 +268,8 @@ def _bench_summary(path: Path) -> BenchSummary | None:
         "cpu": _get(b, "cpu", "model"), "threads": b.get("threads"), "torch": b.get("torch"),
         "backend": _get(b, "backend", "name"), "checkpoint": b.get("checkpoint"),
         "mean_agents": _get(b, "scenes", "mean_agents"), "load_avg": b.get("load_avg_start"),
-        "latency_ms": {}, "main_runner": main}
+        "latency_ms": {}, "main_runner": main,
+        "iters": _get(b, "config", "iters"), "warmup": _get(b, "config", "warmup")}
     for bs, entry in (b.get("batches") or {}).items():
         for runner, stats in (entry.get("timings") or {}).items():
             if runner in (main, "model[eager]"):

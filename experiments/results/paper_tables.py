@@ -215,9 +215,19 @@ def table3(runs: list[Job], blocks: Blocks, paper: dict, digits: int) -> list[Ta
         t.add([f"mfp (ours, `{r['run_name']}`, {b.get('backend')})", "map-free", cell, fde, hw,
                f"`task=bench`, {b.get('mean_agents')} agents/scene"])
     t.notes.append("The paper does not state the hardware of its timings; ours are medians of "
-                   "100 timed forwards after 10 warm-up ones (mfp/bench.py) on the CPU named. "
+                   f"{_protocol(benches)} (mfp/bench) on the CPU named. "
                    "Different hardware: compare orders of magnitude, not the values.")
     return [t]
+
+
+def _protocol(benches: list[Job]) -> str:
+    """'100 timed forwards after 10 warm-up ones', as each bench.json's config recorded it."""
+    def words(iters, warmup) -> str:
+        return (f"{iters if iters is not None else '`bench.iters`'} timed forwards after "
+                f"{warmup if warmup is not None else '`bench.warmup`'} warm-up ones")
+
+    protocols = dict.fromkeys((r["bench"]["iters"], r["bench"]["warmup"]) for r in benches)
+    return " / ".join(words(*p) for p in protocols)
 
 
 def build_tables(runs: list[Job], paper: dict | None = None, stage: str = "val",

@@ -183,6 +183,12 @@ def _read_record(path: Path) -> tuple[RunRecord | None, str | None]:
         return None, f"unreadable metrics.json ({err.__class__.__name__}: {text})"
 
 
+def _first_line(text: str, limit: int = 200) -> str:
+    """The first line of an error message, cut to `limit` characters (the log has the rest)."""
+    line = text.strip().splitlines()[0] if text.strip() else ""
+    return line if len(line) <= limit else line[:limit - 3] + "..."
+
+
 def _task_name(task: Any) -> str | None:
     # an enum-valued task may have been written as `Task.train`
     return str(task).rsplit(".", 1)[-1] if task is not None else None
@@ -206,6 +212,8 @@ def read_job(d: Path) -> Job:
         if bench is not None and not bench["checkpoint"]:  # the timed weights, from the job
             bench["checkpoint"] = (record.checkpoint if record else None) or _get(cfg, "ckpt_path")
         reason = None if bench else "no bench.json (the benchmark raised or is still running)"
+    if reason and record is not None and record.status == "failed" and record.error:
+        reason += f"; it raised {_first_line(record.error)}"
     corruption = _get(cfg, "eval", "corruption") or (record.corruption if record else None) or {}
     info = record.data if record is not None else None
     source = info.source if info else None

@@ -24,7 +24,9 @@ def test_collect_runs_finds_every_job_and_its_status(logs):
     assert killed["run_name"] == "ablation_ssam" and killed["seed"] == 2  # from .hydra/config.yaml
     assert data_key(killed) == ("synthetic", "argoverse", (6,))
     raised = by_dir["3_+experiment=ablation_ssam,seed=1"]
-    assert raised["status"] == "failed" and "no validation metrics" in raised["reason"]
+    assert raised["status"] == "failed" and raised["reason"] == (
+        "metrics.json has no validation metrics (the job raised before evaluating); it raised "
+        "RuntimeError: raised during fit")  # the record's error
     assert Path(raised["log"]).name == "train.log"
     ok = by_dir["0_seed=1"]
     assert ok["status"] == "ok" and ok["epochs"] == 8 and ok["train_scenes"] == 6000
@@ -112,11 +114,15 @@ def test_bench_report_is_found_through_the_record(tmp_path):
     (older / ".hydra/config.yaml").write_text(yaml.safe_dump({**cfg, "ckpt_path": str(ckpt)}))
     missing = bench_job(tmp_path, "missing", ckpt, {"1": 1.0})
     (missing / "bench.json").unlink()
+    RunRecord(task="bench", status="failed", error="ValueError: bench.threads=0\nmore\n").write(
+        missing / "metrics.json")
     jobs = {Path(r["dir"]).name: r for r in collect_runs(tmp_path)}
     assert jobs["named"]["status"] == "ok" and jobs["named"]["bench"]["checkpoint"] == str(ckpt)
     assert jobs["named"]["bench"]["latency_ms"] == {"model[eager]": {"1": 3.0}}
     assert jobs["older"]["bench"]["latency_ms"] == {"model[eager]": {"1": 5.0}}
     assert jobs["older"]["bench"]["checkpoint"] == str(ckpt)
-    assert jobs["missing"]["status"] == "failed" and "no bench.json" in jobs["missing"]["reason"]
+    assert jobs["missing"]["status"] == "failed" and jobs["missing"]["reason"] == (
+        "no bench.json (the benchmark raised or is still running); it raised "
+        "ValueError: bench.threads=0")  # the first line of the record's error
     record = RunRecord.read(named / "metrics.json")
     assert record.task == "bench" and record.report.endswith("latency.json")

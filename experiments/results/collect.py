@@ -220,6 +220,7 @@ def read_job(d: Path) -> Job:
     if _get(cfg, "data", "source", "split_file") == "av1_real":
         source = "av1_real"  # the small real subset is its own data setting
     ks = (info.ks if info else None) or _get(cfg, "data", "ks")
+    # a record leaves unset fields out of the file (RunRecord.to_dict): None means "not said"
     seed = record.seed if record is not None and record.seed is not None else _get(cfg, "seed")
     return {
         "dir": str(d),

@@ -21,9 +21,9 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf, open_dict
 from torch import nn
 
-import mfp.config  # noqa: F401  (registers the structured-config schemas)
 from mfp.callbacks import RunInfo
 from mfp.checkpoints import AtomicCheckpointIO, load_weights
+from mfp.config import validate  # importing mfp.config registers the schemas
 from mfp.data.corruption import Corruption
 from mfp.data.datamodule import TrajectoryDataModule
 
@@ -37,7 +37,8 @@ def compose_config(overrides: Sequence[str] = (), config_name: str = "config") -
     """The config `python -m mfp.run OVERRIDES` would run with, composed from `conf/`.
 
     `paths.output_dir` is the run directory Hydra would have made (`hydra.run.dir`) unless an
-    override sets it; the `hydra` node itself is dropped, as a task never sees it.
+    override sets it; the `hydra` node itself is dropped, as a task never sees it. Values out of
+    range raise `mfp.config.ConfigError` (see `mfp.config.validate`).
     """
     if GlobalHydra.instance().is_initialized():
         GlobalHydra.instance().clear()
@@ -53,6 +54,7 @@ def compose_config(overrides: Sequence[str] = (), config_name: str = "config") -
         if "paths" in cfg:
             cfg.paths.output_dir = str(cfg.paths.output_dir)
         del cfg["hydra"]
+    validate(cfg)
     return cfg
 
 

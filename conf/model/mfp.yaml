@@ -20,7 +20,13 @@ net:
   patch_stride: 2
   trend: true
   social_attention: dense
+  ffn_mult: 4            # feed-forward width of every attention block, times hidden
+  gate_hidden: 16        # hidden width of the selective attention's gate MLP
   dropout: 0.1
+  in_features: 4         # per history step: x, y, vx, vy (the SceneBatch contract)
+  num_agent_types: 5     # agent classes of mfp.data.batch.AGENT_TYPES
+  cv_anchor: true        # modes are offsets from the constant-velocity extrapolation
+  cv_window: 5           # observed steps averaged for that velocity
 lr: 2.0e-3
 weight_decay: 1.0e-2
 warmup_ratio: 0.05

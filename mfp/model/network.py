@@ -115,9 +115,9 @@ class MFPNet(nn.Module):
         if t_h != self.t_h or f != self.in_features:
             raise ValueError(
                 f"MFPNet was built for histories [*, *, {self.t_h}, {self.in_features}] "
-                f"(t_h, in_features) but got hist {tuple(hist.shape)}; set model.t_h / "
-                "model.in_features to the data set's values."
-            )
+                f"(t_h, in_features) but got hist {tuple(hist.shape)}; t_h follows the data set "
+                "(its timing, conf/data/*.yaml) and in_features is model.net.in_features: "
+                "build the network with mfp.build.build_net from the data's config.")
         steps_valid = hist_mask.reshape(b * a, t_h)
         e = self.filter(self.embed(hist.reshape(b * a, t_h, f), steps_valid))
         nodes = self.temporal(e, steps_valid).view(b, a, -1)

@@ -22,6 +22,7 @@ from torch import nn
 
 from mfp import build
 from mfp.checkpoints import check_checkpoint, resolve_checkpoint
+from mfp.config import ConfigError
 from mfp.data.datamodule import TrajectoryDataModule
 from mfp.lit import TrajectoryLitModule
 from mfp.record import DataInfo, RunRecord
@@ -63,7 +64,7 @@ class Session:
 def require_checkpoint(task: str, session: Session) -> None:
     """A trained model's task needs `ckpt_path` (parameter-free baselines run without)."""
     if session.module.trainable and session.ckpt is None:
-        raise ValueError(f"task={task} needs ckpt_path=<checkpoint> for a trained model (only "
+        raise ConfigError(f"task={task} needs ckpt_path=<checkpoint> for a trained model (only "
                          "parameter-free baselines such as model=cv run without; random "
                          "weights would be evaluated otherwise)")
 
@@ -81,6 +82,7 @@ def _record_provenance(record: RunRecord, datamodule: TrajectoryDataModule, net:
 @contextmanager
 def session(cfg: DictConfig, out: Path, record: RunRecord, stage: str | None) -> Iterator[Session]:
     """Build the run's objects (data set up for `stage`) and close its loggers afterwards."""
+    ckpt = resolve_checkpoint(cfg.get("ckpt_path"), out)  # a wrong path fails before any work
     L.seed_everything(cfg.seed, workers=True)
     datamodule = build.build_datamodule(cfg)
     if datamodule.corruption is not None:
@@ -92,7 +94,6 @@ def session(cfg: DictConfig, out: Path, record: RunRecord, stage: str | None) ->
     run_info = {"config": OmegaConf.to_yaml(cfg, resolve=True), "git_revision": git_revision(),
                 "cache_keys": datamodule.cache_keys(), "run_name": cfg.run_name}
     _record_provenance(record, datamodule, net, run_info)
-    ckpt = resolve_checkpoint(cfg.get("ckpt_path"), out)
     resume_info = check_checkpoint(ckpt, run_info, module) if ckpt is not None else {}
     loggers = build.build_loggers(cfg, out, resume_info.get("wandb_id"))
     try:

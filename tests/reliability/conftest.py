@@ -15,7 +15,7 @@ import time
 from pathlib import Path
 
 import pytest
-from run.conftest import cache_dir, compose_cfg, run_cli, tiny  # noqa: F401 - shared fixtures
+from tasks.conftest import cache_dir, compose_cfg, run_cli, tiny  # noqa: F401 - shared fixtures
 
 REPO = Path(__file__).resolve().parents[2]
 

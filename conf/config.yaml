@@ -15,7 +15,7 @@ defaults:
   - hparams_search: null
   - optional local: default   # machine-specific overrides, not committed (conf/local/default.yaml)
 
-task: train            # train | eval | predict | bench | export
+task: train            # train | eval | predict | plot | bench | export
 run_name: mfp          # names the run directory and the dashboard run
 seed: 42
 ckpt_path: null        # eval/predict: a checkpoint; train: `last` or a path resumes
@@ -34,7 +34,7 @@ plot:                  # task=plot (mfp/viz.py): a grid and one PNG per scene, b
   cols: 4
   seed: 0
 runtime:               # process settings applied before any task (mfp/runtime.py)
-  tune_malloc: true      # glibc keeps freed tensors for reuse: no page faults per batch (up to 0.8x forward time)
+  tune_malloc: true      # glibc keeps freed tensors for reuse: no page faults per batch (mfp/runtime.py)
 export:                # task=export (mfp/export.py): formats and the parity tolerance vs eager
   formats: [onnx, torchscript, export]
   atol: 1.0e-4

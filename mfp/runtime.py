@@ -8,10 +8,10 @@ model that is most of what the profiler books as `aten::copy_` (the bias broadca
 writes into its new output first) and the first add into the selective gate's
 `[B, L_q, L_k, H]` hidden tensor. How often that happens depends on the allocation history
 (glibc adapts its thresholds to the chunks freed so far): a process that runs batch-32 forwards
-in a loop re-faults 900-17,000 pages per forward, 2-23 ms of kernel time, and runs 0.79-0.86x as
-fast once tuned; after other batch sizes ran first it may fault none, and tuning is neutral
+in a loop may re-fault thousands of pages in every forward, and runs markedly faster once
+tuned; after other batch sizes ran first it may fault none, and tuning is neutral
 (`python benchmarks/allocator.py --batch-sizes 32` and `--batch-sizes 1,32,64` show both,
-side by side with page-fault counts).
+side by side with page-fault counts; README.md quotes the figures).
 
 `tune_malloc()` raises glibc's mmap threshold to 256 MiB (32 MiB where an older glibc caps it)
 and disables trimming, so buffers are recycled inside the heap: the steady state of a training

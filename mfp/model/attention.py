@@ -34,7 +34,7 @@ Open choices resolved:
 - `dense` runs through `F.scaled_dot_product_attention` (fused kernels); the other modes need
   the explicit score matrix.
 
-Speed (issue 7; each is the same function, pinned by the tests above):
+Speed (each is the same function, pinned by the tests):
 - `build_attention_mask` also builds an additive `-inf` bias once per batch; the explicit modes
   add it to the scores once (in place) and derive both branches from the result
   (softmax(-inf) = 0, ReLU(-inf)^2 = 0), instead of masking each branch separately.
@@ -113,9 +113,9 @@ def build_attention_mask(key_valid: Tensor, causal: bool = False,
 
 
 # PyTorch's CPU softmax kernel takes a scalar path when the reduced axis is shorter than one
-# vector register (16 fp32 lanes with AVX-512): measured ~10x slower than exp / sum / div at
-# L_k = 11 (the trend branch), e.g. 5.2 ms vs 0.75 ms on [544, 4, 11, 11]; at L_k >= 16 the
-# kernel is the faster one. Same function either way (within float rounding, ~2e-7).
+# vector register (16 fp32 lanes with AVX-512), several times slower than exp / sum / div at
+# L_k = 11 (the trend branch); at L_k >= 16 the kernel is the faster one. Same function either
+# way (within float rounding, ~2e-7).
 _SHORT_SOFTMAX = 16
 
 

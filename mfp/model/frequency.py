@@ -34,10 +34,10 @@ Open choices resolved (method.md section 1):
   matmuls for export. Tests check them against `torch.fft.rfft` / `torch.fft.irfft`.
 - `|X|` uses `sqrt(re^2 + im^2 + 1e-12)` so the gradient stays finite at the (zero) DC bin.
 
-Speed (issue 7): the forward never normalises. sigma cancels in the output, the DC bin carries
-mu through the transform pair, and the gate's normalised magnitudes come from the raw spectrum
+Speed: the forward never normalises. sigma cancels in the output, the DC bin carries mu
+through the transform pair, and the gate's normalised magnitudes come from the raw spectrum
 with Parseval's sigma^2 (`expert_gates`): the same function without four passes over
-`[B', T_h, C]` (0.62x the filter's time at batch 32; tests pin it to the definition above).
+`[B', T_h, C]` (tests pin it to the definition above).
 """
 
 from __future__ import annotations

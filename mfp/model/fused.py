@@ -1,4 +1,4 @@
-"""One fused call for Linear + bias + activation at CPU inference (issue 7).
+"""One fused call for Linear + bias + activation at CPU inference.
 
 `linear(x, layer, activation)` equals `activation(layer(x))` for activation in
 {'none', 'relu', 'gelu'} (GELU exact, erf form, like `nn.GELU()`). In eager CPU inference on a
@@ -10,10 +10,9 @@ kernel inductor emits for the same pattern), which
 - applies the activation in the matmul's epilogue, instead of reading and writing the whole
   `[rows, out]` tensor again (GELU on the FFN's 4D-wide hidden tensor is the largest such pass).
 
-Measured at 11,424 rows (batch 32 x 17 agents x 21 tokens; 2 threads, malloc tuned):
-64 -> 256 + GELU 1.9 ms against 2.4 ms, 64 -> 64 + ReLU 0.36 against 0.54 ms; below about
-2,000 rows the primitive's fixed cost makes it slower than `F.linear` (batch 1 has 357), so
-small inputs keep the plain path. The result is the same function (outputs equal to float
+The primitive has a fixed cost per call that only pays off on many rows (batch 32 x 17
+agents x 21 tokens has 11,424; batch 1 has 357), so inputs below `FUSED_MIN_ROWS` keep the plain
+path (`task=bench` measures both). The result is the same function (outputs equal to float
 rounding, tested). Everywhere else the plain ops run: whenever autograd records (training),
 under autocast (the primitive would ignore it), while tracing, compiling or exporting (those
 graphs keep standard ops; inductor fuses them itself), off CPU, or where oneDNN is missing.
@@ -29,7 +28,7 @@ ACTIVATIONS: dict[str, object] = {"none": None, "relu": F.relu, "gelu": F.gelu}
 # oneDNN's post-op names and their algorithm argument ("none" = exact erf GELU)
 _POST_OPS: dict[str, tuple[str, str]] = {"none": ("none", ""), "relu": ("relu", ""),
                                          "gelu": ("gelu", "none")}
-# rows (all axes but the last) from which the primitive beats F.linear here (see the docstring)
+# rows (all axes but the last) from which the primitive beats F.linear (see the docstring)
 FUSED_MIN_ROWS = 2048
 
 _ONEDNN = (torch.backends.mkldnn.is_available()

@@ -1,4 +1,4 @@
-"""Item 4: hostile input. Random and mutated files for the Argoverse, AV2, nuScenes and ETH/UCY
+"""Hostile input. Random and mutated files for the Argoverse, AV2, nuScenes and ETH/UCY
 readers, and random scene lists for SceneBatch construction. Every outcome is a valid scene (no
 NaN at observed steps) or the reader's own `InputError` naming the file: never another
 exception, a hang, or a scene with NaN.

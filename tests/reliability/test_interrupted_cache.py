@@ -1,4 +1,4 @@
-"""Item 1: a cache build killed with SIGKILL at a random point leaves nothing loadable; the
+"""A cache build killed with SIGKILL at a random point leaves nothing loadable; the
 rerun reuses the finished shards (does not redo them) and is byte-identical to a clean build."""
 
 from __future__ import annotations

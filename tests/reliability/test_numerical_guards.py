@@ -1,4 +1,4 @@
-"""Item 5: non-finite losses or gradients stop training naming the scenes (or are skipped,
+"""Non-finite losses or gradients stop training naming the scenes (or are skipped,
 counted and logged with trainer.skip_nonfinite=true); extreme but valid inputs give finite
 predictions."""
 

@@ -1,4 +1,4 @@
-"""Item 2 of the reliability issue: a training run killed with SIGKILL resumes with
+"""A training run killed with SIGKILL resumes with
 `ckpt_path=last` and ends bit-identical (CPU) to a run that was never interrupted; damaged or
 foreign checkpoints are refused saying what does not match."""
 
@@ -68,7 +68,7 @@ def test_killed_mid_epoch_resumes_bit_identically(compose_cfg, tmp_path, cache_d
 
 
 def test_same_seed_same_metrics(compose_cfg, tmp_path):
-    """Item 3: two runs with one seed and config give the same metrics.json (trainer.deterministic
+    """Two runs with one seed and config give the same metrics.json (trainer.deterministic
     is on in the tests' tiny settings)."""
     run(compose_cfg(["callbacks=none"], output=tmp_path / "a"))
     run(compose_cfg(["callbacks=none"], output=tmp_path / "b"))

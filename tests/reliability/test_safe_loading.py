@@ -1,4 +1,4 @@
-"""Item 7: nothing unpickles untrusted files. Checkpoints load with `weights_only=True`, arrays
+"""Nothing unpickles untrusted files. Checkpoints load with `weights_only=True`, arrays
 with `allow_pickle=False`, YAML with safe loaders; a scan of the source enforces it."""
 
 from __future__ import annotations

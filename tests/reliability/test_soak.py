@@ -1,4 +1,4 @@
-"""Item 8: the data module under load. Many epochs over one cache with several worker processes:
+"""The data module under load. Many epochs over one cache with several worker processes:
 memory stays flat and every scene is served exactly once per epoch (also when an epoch is
 resumed in the middle)."""
 

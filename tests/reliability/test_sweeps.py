@@ -1,4 +1,4 @@
-"""Item 6: in a multirun where one job raises, the other jobs finish and keep their results;
+"""In a multirun where one job raises, the other jobs finish and keep their results;
 the failed job's metrics.json says why; experiments/tables.py marks its row failed."""
 
 from __future__ import annotations

@@ -11,7 +11,7 @@ Layouts (`data.root`):
 - either of these packed as a `.tar.xz` (or other tar) archive: it is unpacked once into
   `extract_dir` (the cache directory in the configs) and reused.
 
-Choices the issue left open and how we resolved them:
+Choices the format leaves open and how we resolved them:
 - Time grid: step k is the k-th distinct timestamp of the file (as argoverse-api's baselines do
   with `np.unique`), never `round((t - t0) / 0.1)`: about 5 % of real files have gaps, and the
   AGENT's rows are the file's timestamps. Velocities use the nominal 0.1 s.

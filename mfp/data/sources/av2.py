@@ -4,7 +4,7 @@ One parquet per scenario (`root/{train,val,test}/<scenario_id>/scenario_<scenari
 read with pyarrow; 110 timesteps at 10 Hz, 50 observed + 60 future (test scenarios have only the
 50 observed). The focal track is the target.
 
-Choices the issue left open and how we resolved them:
+Choices the format leaves open and how we resolved them:
 - Time grid: the `timestep` column (0..109) is the step index; rows at or beyond 50 + 60 are
   ignored, and in unlabelled splits everything from step 50 on is.
 - Neighbours: as for Argoverse 1, tracks observed at the current step (49) within `radius` of

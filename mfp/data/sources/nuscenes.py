@@ -6,7 +6,7 @@ train, train_val, val, mini_train, mini_val) directly with `json`: no nuscenes-d
 numpy < 2). 2 Hz, 4 past + current, 12 future; the target is the token's instance, its
 neighbours the other annotated agents of the token's sample.
 
-Choices the issue left open and how we resolved them:
+Choices the format leaves open and how we resolved them:
 - Time grid: the scene's chain of samples (`prev`/`next`) around the token's sample; an agent
   is observed at a step when it has an annotation in that sample. The devkit's PredictHelper
   walks the instance's own annotation chain within 2 s (6 s) plus a 0.15 s buffer; on regular

@@ -18,7 +18,7 @@ position and orientation, so the target-centric transform is exercised as on rea
 Generation is vectorised over a chunk of scenes (`chunk_size`, the work unit of the cache): the
 simulation loops over time steps only, with numpy operations over [scenes, agents].
 
-Choices the issue left open: the target's current observed position is never an outlier
+Choices left open: the target's current observed position is never an outlier
 (it defines the frame; real benchmarks' current positions are tracked boxes); the heading
 fallback for a target that has not moved is its true path heading (as a data set with yaw would
 supply); the simulation runs at 10 Hz and is subsampled for the 2 Hz preset.

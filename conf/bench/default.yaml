@@ -14,7 +14,7 @@ train_dt: null            # seconds per future step for the loss's velocity term
 bf16: false               # also eager under CPU bf16 autocast: speed-up and minADE/minFDE effect
 onnx_path: null           # onnxruntime backend: an existing model.onnx (null: export one first)
 compile_mode: null        # torch.compile mode (null, max-autotune-no-cudagraphs, ...): its inductor options
-compile_freezing: false   # inductor freezing: weights constant-folded, linears prepacked for oneDNN (inference only; ~neutral here)
+compile_freezing: false   # inductor freezing: weights constant-folded, linears prepacked for oneDNN (inference only)
 compile_cpp_wrapper: true  # inductor cpp_wrapper: the compiled graph is launched from C++, not Python (faster calls)
 onnx_spinning: false      # onnxruntime intra-op threads spin while idle (lower latency, but steals a shared CPU)
 compare: []               # experiment overlays timed beside the model, e.g. [attention_dense, attention_sparse]

@@ -14,6 +14,7 @@ source:
   min_target_hist: 20        # the AGENT must be observed at this many of the 20 history steps
   files_per_unit: 64         # CSVs per preprocessing work unit
   on_error: raise            # raise | skip (skipped files are logged and listed under skip_report_dir)
+  max_skip_fraction: 0.05    # on_error=skip: fail when more than this share of a split's files is bad
   skip_report_dir: ${paths.cache_dir}/skipped
   extract_dir: ${paths.cache_dir}/extracted
 cache_dir: ${paths.cache_dir}

@@ -17,6 +17,7 @@ source:
   min_target_hist: 20
   files_per_unit: 64
   on_error: raise
+  max_skip_fraction: 0.05
   skip_report_dir: ${paths.cache_dir}/skipped
   extract_dir: ${paths.cache_dir}/extracted
 cache_dir: ${paths.cache_dir}

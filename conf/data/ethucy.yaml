@@ -14,6 +14,7 @@ source:
   max_neighbors: 64
   windows_per_unit: 256
   on_error: raise
+  max_skip_fraction: 0.05
   skip_report_dir: ${paths.cache_dir}/skipped
 cache_dir: ${paths.cache_dir}
 batch_size: 64

@@ -15,6 +15,7 @@ source:
   heading: annotation        # annotation: the target box's yaw; motion: from positions
   tokens_per_unit: 256
   on_error: raise
+  max_skip_fraction: 0.05
   skip_report_dir: ${paths.cache_dir}/skipped
 cache_dir: ${paths.cache_dir}
 batch_size: 64

@@ -8,27 +8,39 @@ Layout of one cache (one source split) under the cache root:
         fut.npy  [N_agents, T_f, 2] float32     fut_mask.npy  [N_agents, T_f] bool   (if futures)
         agent_type.npy [N_agents] int8          offsets.npy [N + 1] int64 (scene i = rows o[i]:o[i+1])
         origin.npy [N, 2] float64  heading.npy [N] float64  maneuver.npy [N] int16  scene_id.npy [N] bytes
-    .build-<source>-<split>-<key16>/  shards of an unfinished build (reused by the next build)
+    .build-<source>-<split>-<key16>/  an unfinished build: units.json (the hash of its work-unit
+                                      list) and one shard per finished unit (reused by the next
+                                      build of the same units)
     <source>-<split>-<key16>.lock     serialises builders across processes and DDP ranks
 
 All arrays are plain `.npy` files (no pickles) opened with `mmap_mode="r"`, so DataLoader workers
 share the page cache instead of each holding a copy. The key is the sha256 of the source's
-fingerprint (its config and input files with sizes and mtimes) and `FORMAT_VERSION`.
+fingerprint (its config, including what shapes the work units, and its input files by relative
+path, size and content hash: see `mfp.data.sources.base`) and `FORMAT_VERSION`, so a copied or
+moved data set finds its caches.
 
 Atomicity: shards are written to a temporary name and renamed; the final cache is assembled in
 a temporary directory that is renamed into place after its manifest is written. A killed build
 therefore leaves either nothing loadable or a complete cache. A cache whose manifest is missing,
 whose key disagrees or whose files fail their size or checksum is rebuilt, with a log line
-saying why.
+saying why. Shards are reused only by a build of the same work-unit list (a shard is known by
+its number alone, so shards cut at another `files_per_unit` would drop and repeat scenes).
+
+Faults: preprocessing workers run in `mfp.data.workers.WorkerPool`, so a worker killed by the
+OOM killer fails the build at once with the unit it held named, and no worker outlives an
+interrupted build. The final arrays' space is reserved (`posix_fallocate`) before they are
+written through memory maps: a full disk is an error naming the folder and the bytes needed,
+not a SIGBUS. Temporaries of dead builders (`*.tmp-<pid>`) are removed under the lock.
 """
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import json
 import logging
-import multiprocessing as mp
 import os
+import re
 import shutil
 import time
 from collections.abc import Sequence
@@ -38,12 +50,18 @@ import numpy as np
 import torch
 
 from mfp.data.batch import Scene, SceneBatch
-from mfp.data.locks import file_lock
+from mfp.data.locks import file_lock, remove_dead_temporaries, temporary_name
 from mfp.data.sources.base import SceneSource
+from mfp.data.workers import WorkerFailed, WorkerPool
 
 log = logging.getLogger(__name__)
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+FORMAT_CHANGES = {
+    2: "inputs are identified by relative path, size and content hash instead of absolute path "
+       "and mtime, and the key holds every setting that shapes the work units",
+}
+"""Why each format version differs from the one before (logged when an older cache is replaced)."""
 AGENT_ARRAYS = ("hist", "hist_mask", "fut", "fut_mask", "agent_type")
 SCENE_ARRAYS = ("offsets", "origin", "heading", "maneuver", "scene_id")
 
@@ -94,14 +112,31 @@ def pack_scenes(scenes: Sequence[Scene], with_future: bool) -> dict[str, np.ndar
     return arrays
 
 
+_DISK_FULL = (errno.ENOSPC, errno.EDQUOT)
+
+
+def _no_space(folder: Path, needed: int, err: OSError) -> CacheError:
+    free = shutil.disk_usage(folder).free
+    return CacheError(
+        f"not enough space in {folder} to build the cache: it needs {needed:,} bytes "
+        f"({needed / 2**30:.2f} GiB) and {free:,} are free ({err.strerror}). Free space there, or "
+        "point data.cache_dir (paths.cache_dir) at a folder with room.")
+
+
 def _write_shard(path: Path, arrays: dict[str, np.ndarray]) -> None:
     # No fsync: a shard is an intermediate file. The rename makes it whole or absent after a
     # crash of the process; after a power loss `_shard_done` reads every member (zip CRCs) and
     # redoes a shard whose data did not reach the disk. Only the final cache is fsynced
     # (`_assemble`). One fsync per shard was ~8 % of an Argoverse build.
-    tmp = path.with_name(path.name + f".tmp-{os.getpid()}")
-    with open(tmp, "wb") as f:
-        np.savez(f, **arrays)
+    tmp = temporary_name(path)
+    try:
+        with open(tmp, "wb") as f:
+            np.savez(f, **arrays)
+    except OSError as err:
+        tmp.unlink(missing_ok=True)
+        if err.errno in _DISK_FULL:
+            raise _no_space(path.parent, sum(a.nbytes for a in arrays.values()), err) from err
+        raise
     os.replace(tmp, path)
 
 
@@ -148,7 +183,9 @@ def build_cache(source: SceneSource, split: str, root: str | os.PathLike, num_wo
     """Build (or reuse) the cache of `source`'s `split` under `root`; returns its directory.
 
     Safe to call from several processes at once: one builds, the others wait and reuse it.
-    `num_workers` > 0 preprocesses work units in that many processes.
+    `num_workers` > 1 preprocesses work units in that many processes. Raises `CacheError` when
+    the build fails, and the source's error (`SkipLimitError`) when more of the split's inputs
+    were skipped than it allows, for a new cache and a reused one alike.
     """
     final, key = cache_dir(root, source, split)
     with file_lock(final.with_name(final.name + ".lock")):
@@ -156,18 +193,42 @@ def build_cache(source: SceneSource, split: str, root: str | os.PathLike, num_wo
         problem = check_cache(final, key, verify=verify)
         if problem is None:
             shutil.rmtree(final.with_name(".build-" + final.name), ignore_errors=True)
-            return final
-        if final.exists():
-            log.warning("cache %s is unusable (%s); rebuilding it", final, problem)
-            shutil.rmtree(final)
         else:
-            stale = sorted(p.name for p in final.parent.glob(f"{source.name}-{split}-*")
-                           if p.is_dir() and p != final)
-            if stale:
-                log.info("config or inputs changed for %s/%s (key %s differs from %s): building a "
-                         "new cache", source.name, split, key[:16], ", ".join(stale))
-        _build(source, split, final, key, num_workers, progress)
-        return final
+            if final.exists():
+                log.warning("cache %s is unusable (%s); rebuilding it", final, problem)
+                shutil.rmtree(final)
+            else:
+                _log_why_new(final, source, split, key)
+            _build(source, split, final, key, num_workers, progress)
+        skipped = json.loads((final / "manifest.json").read_text()).get("skipped")
+    if skipped is not None:
+        source.check_skips(split, skipped)
+    return final
+
+
+def _log_why_new(final: Path, source: SceneSource, split: str, key: str) -> None:
+    """Say why a cache is built when caches of the same source and split exist under other keys."""
+    pattern = re.compile(rf"{re.escape(source.name)}-{re.escape(split)}-[0-9a-f]{{16}}")
+    others = sorted(p for p in final.parent.glob(f"{source.name}-{split}-*")
+                    if p.is_dir() and p != final and pattern.fullmatch(p.name))
+    if not others:
+        return
+    older = {}
+    for p in others:
+        try:
+            version = json.loads((p / "manifest.json").read_text()).get("format_version")
+        except (OSError, ValueError):
+            continue
+        if isinstance(version, int) and version < FORMAT_VERSION:
+            older[p.name] = version
+    if older:
+        log.info("%s/%s: building the cache anew (key %s): %s were built by an older cache format "
+                 "(%s; now %d: %s). They are not used any more and can be deleted.", source.name,
+                 split, key[:16], ", ".join(older), ", ".join(map(str, sorted(set(older.values())))),
+                 FORMAT_VERSION, FORMAT_CHANGES.get(FORMAT_VERSION, "see mfp/data/cache.py"))
+    else:
+        log.info("config or inputs changed for %s/%s (key %s differs from %s): building a new cache",
+                 source.name, split, key[:16], ", ".join(p.name for p in others))
 
 
 def _remove_leftovers(final: Path) -> None:
@@ -175,20 +236,45 @@ def _remove_leftovers(final: Path) -> None:
 
     Runs under the cache's lock, so no live builder owns them. Finished shards stay (reused).
     """
-    for tmp in final.parent.glob(final.name + ".tmp-*"):
-        log.info("removing %s, left by a killed build", tmp)
-        shutil.rmtree(tmp, ignore_errors=True)
+    remove_dead_temporaries(final.parent, final.name)
     work = final.with_name(".build-" + final.name)
-    for tmp in work.glob("*.tmp-*") if work.is_dir() else []:
-        tmp.unlink(missing_ok=True)
+    remove_dead_temporaries(work)
+
+
+def _work_folder(final: Path, units: list) -> Path:
+    """The unfinished build's folder, holding shards of exactly this work-unit list.
+
+    Shards are numbered by unit, so shards cut from another list (the same inputs chunked at
+    another `files_per_unit`, from a source whose key leaves that out) would drop and repeat
+    scenes: a folder whose recorded list differs is emptied first, with a log line.
+    """
+    work = final.with_name(".build-" + final.name)
+    record = work / "units.json"
+    units_hash = hashlib.sha256(repr(units).encode()).hexdigest()
+    try:
+        saved = json.loads(record.read_text()).get("units_hash")
+    except (OSError, ValueError, AttributeError):
+        saved = None
+    if work.exists() and saved != units_hash:
+        shards = len(list(work.glob("shard-*")))
+        if shards:
+            log.warning("discarding %d shards of an interrupted build of %s: they were made for "
+                        "another list of work units (%s, now %d units %s)", shards, final.name,
+                        "unrecorded" if saved is None else saved[:16], len(units), units_hash[:16])
+        shutil.rmtree(work)
+    if not record.exists():
+        work.mkdir(parents=True, exist_ok=True)
+        tmp = temporary_name(record)
+        tmp.write_text(json.dumps({"units_hash": units_hash, "num_units": len(units)}))
+        os.replace(tmp, record)
+    return work
 
 
 def _build(source, split, final: Path, key: str, num_workers: int, progress: bool) -> None:
     started = time.perf_counter()
     with_future = source.has_future(split)
     units = list(source.work_units(split))
-    work = final.with_name(".build-" + final.name)
-    work.mkdir(parents=True, exist_ok=True)
+    work = _work_folder(final, units)
     shard = [str(work / f"shard-{i:06d}.npz") for i in range(len(units))]
     todo = [i for i in range(len(units)) if not _shard_done(shard[i])]
     if len(todo) < len(units):
@@ -197,27 +283,33 @@ def _build(source, split, final: Path, key: str, num_workers: int, progress: boo
     jobs = [(source, split, i, units[i], shard[i], with_future) for i in todo]
     bar = _progress(len(units), len(units) - len(todo), f"cache {source.name}/{split}", progress)
     failed: list[tuple[int, BaseException]] = []
-    if num_workers > 1 and len(jobs) > 1:  # a pool of one only adds a fork and the IPC
-        ctx = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
-        with ctx.Pool(min(num_workers, len(jobs))) as pool:
-            for index, _, err in pool.imap_unordered(_build_unit, jobs):
+    try:
+        if num_workers > 1 and len(jobs) > 1:  # a pool of one only adds a fork and the IPC
+            with WorkerPool(_build_unit, min(num_workers, len(jobs))) as pool:
+                for _, (index, _, err) in pool.imap_unordered(jobs):
+                    bar.update(1)
+                    if err is not None:
+                        failed.append((index, err))
+        else:
+            for job in jobs:
+                index, _, err = _build_unit(job)
                 bar.update(1)
                 if err is not None:
                     failed.append((index, err))
-    else:
-        for job in jobs:
-            index, _, err = _build_unit(job)
-            bar.update(1)
-            if err is not None:
-                failed.append((index, err))
-    if failed:
+    except WorkerFailed as err:
+        held = "" if err.position is None else f" while building unit {units[todo[err.position]]!r}"
+        raise CacheError(
+            f"building {final.name} failed: {err}{held}. The finished units' shards are kept and "
+            "reused when you rerun; if memory ran out, lower data.preprocess_workers or make the "
+            "work units smaller (data.source.files_per_unit).") from err
+    finally:
         bar.close()
+    if failed:
         index, err = min(failed, key=lambda f: f[0])
         raise CacheError(
             f"building {final.name} failed in {len(failed)} of {len(units)} work units; the first, "
             f"unit {units[index]!r}: {type(err).__name__}: {err}. The other units' shards are kept "
             "and reused when you rerun after fixing the cause.") from err
-    bar.close()
     _assemble(work, shard, final, key, source, split, with_future)
     shutil.rmtree(work, ignore_errors=True)
     log.info("built cache %s in %.1f s", final, time.perf_counter() - started)
@@ -237,54 +329,18 @@ def _assemble(work: Path, shards: list[str], final: Path, key: str, source, spli
     Streams one array of one shard at a time, so assembling a cache never needs more memory
     than its largest shard array (a full Argoverse train split is gigabytes).
     """
-    parts = []
-    for path in shards:
-        if Path(path + ".empty").exists():
-            continue
-        try:
-            z = np.load(path, allow_pickle=False)
-            z["offsets"]  # noqa: B018 - touch one member so a damaged archive fails here
-        except Exception as err:  # noqa: BLE001 - a damaged shard: drop it so the rerun redoes it
-            Path(path).unlink(missing_ok=True)
-            raise CacheError(f"shard {path} of {final.name} is damaged ({err}); it was removed, "
-                             "rerun to rebuild it") from err
-        parts.append(z)
-    if not parts:
-        raise CacheError(
-            f"{source.name}/{split} produced no scenes: check data.root and the split definition "
-            "(every input was empty or skipped)")
-    tmp = final.with_name(final.name + f".tmp-{os.getpid()}")
+    parts = _open_shards(shards, final)
+    tmp = temporary_name(final)
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
-    names = list(AGENT_ARRAYS if with_future else AGENT_ARRAYS[:2] + AGENT_ARRAYS[4:]) + list(SCENE_ARRAYS)
-    counts = np.concatenate([np.diff(z["offsets"]) for z in parts])
-    offsets = np.zeros(len(counts) + 1, np.int64)
-    np.cumsum(counts, out=offsets[1:])
-    n_scenes, n_agents = len(counts), int(offsets[-1])
-    np.save(tmp / "offsets.npy", offsets)
-    for name in names:
-        if name == "offsets":
-            continue
-        per_scene = name in SCENE_ARRAYS
-        first = parts[0][name]
-        dtype = first.dtype
-        if name == "scene_id":
-            dtype = np.dtype(f"S{max(z['scene_id'].dtype.itemsize for z in parts)}")
-        rows = n_scenes if per_scene else n_agents
-        mm = np.lib.format.open_memmap(tmp / f"{name}.npy", mode="w+", dtype=dtype,
-                                       shape=(rows,) + first.shape[1:])
-        at = 0
+    try:
+        n_scenes, n_agents = _write_arrays(tmp, parts, final, with_future)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)  # a full disk gets its space back at once
+        raise
+    finally:
         for z in parts:
-            block = z[name]
-            mm[at:at + len(block)] = block
-            at += len(block)
-            del block
-        if at != rows:
-            raise CacheError(f"shards of {final.name} disagree on the length of {name}")
-        mm.flush()
-        del mm
-    for z in parts:
-        z.close()
+            z.close()
     files = {p.name: {"bytes": p.stat().st_size, "sha256": _sha256(p)} for p in sorted(tmp.glob("*.npy"))}
     t = source.timing
     manifest = {
@@ -300,12 +356,12 @@ def _assemble(work: Path, shards: list[str], final: Path, key: str, source, spli
         "files": files,
         "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
     }
-    # Inputs a reader skipped (data.on_error=skip): listed with their reasons so nothing is
-    # dropped silently; `skip_report` also logs a one-line summary at the end of the build.
-    report = getattr(source, "skip_report", None)
-    if callable(report):
-        skipped = report(split)
-        manifest["skipped"] = {"count": len(skipped), "files": skipped}
+    # Inputs a reader skipped (data.on_error=skip): counted against the split's inputs and listed
+    # with their reasons, so nothing is dropped silently (`build_cache` enforces the source's
+    # max_skip_fraction); the report also logs a one-line summary at the end of the build.
+    skipped = source.skip_summary(split)
+    if skipped is not None:
+        manifest["skipped"] = skipped
     with open(tmp / "manifest.json", "w") as f:
         json.dump(manifest, f, indent=1, default=str)
         f.flush()
@@ -314,6 +370,95 @@ def _assemble(work: Path, shards: list[str], final: Path, key: str, source, spli
         with open(p, "rb") as f:
             os.fsync(f.fileno())
     os.replace(tmp, final)
+
+
+def _open_shards(shards: list[str], final: Path) -> list:
+    """The non-empty shards, opened (lazily read `NpzFile`s); a damaged one is removed and named."""
+    parts = []
+    for path in shards:
+        if Path(path + ".empty").exists():
+            continue
+        try:
+            z = np.load(path, allow_pickle=False)
+            z["offsets"]  # noqa: B018 - touch one member so a damaged archive fails here
+        except Exception as err:  # noqa: BLE001 - a damaged shard: drop it so the rerun redoes it
+            for opened in parts:
+                opened.close()
+            Path(path).unlink(missing_ok=True)
+            raise CacheError(f"shard {path} of {final.name} is damaged ({err}); it was removed, "
+                             "rerun to rebuild it") from err
+        parts.append(z)
+    if not parts:
+        raise CacheError(
+            f"{final.name} produced no scenes: check data.root and the split definition "
+            "(every input was empty or skipped)")
+    return parts
+
+
+def _write_arrays(tmp: Path, parts: list, final: Path, with_future: bool) -> tuple[int, int]:
+    """Write the cache's arrays into `tmp` from the shards; returns (scenes, agents).
+
+    Every file is created at its full size and its blocks reserved before any data is written.
+    """
+    names = list(AGENT_ARRAYS if with_future else AGENT_ARRAYS[:2] + AGENT_ARRAYS[4:]) + list(SCENE_ARRAYS)
+    counts = np.concatenate([np.diff(z["offsets"]) for z in parts])
+    offsets = np.zeros(len(counts) + 1, np.int64)
+    np.cumsum(counts, out=offsets[1:])
+    n_scenes, n_agents = len(counts), int(offsets[-1])
+    maps = {"offsets": np.lib.format.open_memmap(tmp / "offsets.npy", mode="w+", dtype=np.int64,
+                                                 shape=offsets.shape)}
+    for name in names:
+        if name == "offsets":
+            continue
+        first = parts[0][name]
+        dtype = first.dtype
+        if name == "scene_id":
+            dtype = np.dtype(f"S{max(z['scene_id'].dtype.itemsize for z in parts)}")
+        rows = n_scenes if name in SCENE_ARRAYS else n_agents
+        maps[name] = np.lib.format.open_memmap(tmp / f"{name}.npy", mode="w+", dtype=dtype,
+                                               shape=(rows,) + first.shape[1:])
+    _reserve(final.parent, [tmp / f"{name}.npy" for name in maps])
+    mm = maps.pop("offsets")
+    mm[:] = offsets
+    mm.flush()
+    for name, mm in maps.items():
+        at = 0
+        for z in parts:
+            block = z[name]
+            mm[at:at + len(block)] = block
+            at += len(block)
+            del block
+        if at != len(mm):
+            raise CacheError(f"shards of {final.name} disagree on the length of {name}")
+        mm.flush()
+    maps.clear()  # unmaps
+    return n_scenes, n_agents
+
+
+def _reserve(folder: Path, files: list[Path]) -> None:
+    """Allocate the files' blocks now (they were created sparse, at full length).
+
+    A memory-mapped write into a sparse file on a full disk has no way to report the error:
+    the kernel sends SIGBUS and the process dies without a message. Reserving first turns that
+    into a `CacheError` naming the folder and the bytes needed. File systems that cannot
+    reserve space (posix_fallocate unsupported) keep the old behaviour.
+    """
+    fallocate = getattr(os, "posix_fallocate", None)
+    if fallocate is None:  # macOS
+        return
+    needed = sum(p.stat().st_size for p in files)
+    for p in files:
+        fd = os.open(p, os.O_RDWR)
+        try:
+            fallocate(fd, 0, os.fstat(fd).st_size)
+        except OSError as err:
+            if err.errno in _DISK_FULL:
+                raise _no_space(folder, needed, err) from err
+            if err.errno in (errno.EOPNOTSUPP, errno.EINVAL, errno.ENOSYS):
+                return
+            raise
+        finally:
+            os.close(fd)
 
 
 # ----------------------------------------------------------------------------- verify / open

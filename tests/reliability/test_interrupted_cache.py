@@ -1,11 +1,17 @@
-"""Item 1: a cache build killed with SIGKILL at a random point leaves nothing loadable; the
-rerun reuses the finished shards (does not redo them) and is byte-identical to a clean build."""
+"""A cache build killed with SIGKILL at a random point leaves nothing loadable; the rerun reuses
+the finished shards (does not redo them) and is byte-identical to a clean build. A rerun that
+cuts the inputs into other work units reuses none of them; an interrupted build leaves no
+preprocessing worker behind."""
 
 from __future__ import annotations
 
+import signal
 import textwrap
+import time
 from pathlib import Path
 
+import numpy as np
+import psutil
 import pytest
 
 from mfp.data.cache import (
@@ -71,8 +77,8 @@ def check_killed_build_then_rerun(tmp_path, reference, root, workers, delay):
     elif killed:  # killed after the cache was renamed into place: it is whole and exact
         assert files_bytes(final) == files_bytes(reference)
     work = root / (".build-" + final.name)
-    # the killed builder's pool workers may still finish the unit in hand (they inherit the lock,
-    # so the rerun waits for them): count the shards once they are gone
+    # the killed builder's workers die with it (they hold its lock until then): count the shards
+    # once the lock is free
     with file_lock(final.with_name(final.name + ".lock")):
         done = {int(p.name[6:12]) for p in work.glob("shard-*.npz")} if work.exists() else set()
     complete = check_cache(final, key) is None
@@ -107,3 +113,87 @@ def test_many_random_kills_of_a_cache_build(tmp_path, fault_rng):
             final, key = cache_dir(root, SyntheticSource(**KW), "train")
             assert check_cache(final, key) is not None or files_bytes(final) == files_bytes(reference)
     check_killed_build_then_rerun(tmp_path, reference, root, 2, fault_rng.uniform(0.0, 1.0))
+
+
+SLOW_AV1_BUILD = textwrap.dedent("""
+    import sys, time
+    from mfp.data.cache import build_cache
+    from mfp.data.sources.argoverse import ArgoverseSource
+
+    load = ArgoverseSource.load_unit
+    def load_unit(self, split, unit):  # the second unit takes long enough to be killed in
+        if unit[1][0] != "2645.csv":
+            time.sleep(30)
+        return load(self, split, unit)
+    ArgoverseSource.load_unit = load_unit
+    build_cache(ArgoverseSource(root=sys.argv[1], splits={"train": "train/data"},
+                                files_per_unit=int(sys.argv[3])), "train", sys.argv[2], progress=False)
+""")
+
+
+def test_a_build_killed_at_two_files_per_unit_rerun_at_three_has_every_scene_once(tmp_path):
+    from data.conftest import av1_csv_folder
+
+    from mfp.data.cache import CachedScenes
+    from mfp.data.sources.argoverse import ArgoverseSource
+
+    root, cache = av1_csv_folder(tmp_path / "av1"), tmp_path / "cache"
+    script = tmp_path / "build.py"
+    script.write_text(SLOW_AV1_BUILD)
+    killed_at_2 = ArgoverseSource(root=root, splits={"train": "train/data"}, files_per_unit=2)
+    final, _ = cache_dir(cache, killed_at_2, "train")
+    first_shard = cache / f".build-{final.name}" / "shard-000000.npz"
+    proc = spawn([str(script), str(root), str(cache), "2"], tmp_path)
+    assert kill_when(proc, first_shard.exists, 0.0), "the build ended before it was killed"
+    rerun = ArgoverseSource(root=root, splits={"train": "train/data"}, files_per_unit=3)
+    path = build_cache(rerun, "train", cache, progress=False)
+    ids = sorted(CachedScenes(path).arrays["scene_id"].astype(str))
+    assert ids == ["2645", "3700", "3828", "3861", "4791", "9999"]  # all six, each once
+    clean = build_cache(rerun, "train", tmp_path / "clean", progress=False)
+    assert files_bytes(path) == files_bytes(clean)
+    assert np.array_equal(np.load(path / "hist.npy"), np.load(clean / "hist.npy"))
+
+
+INTERRUPTIBLE_BUILD = textwrap.dedent("""
+    import os, sys, time
+    from mfp.data.cache import build_cache
+    from mfp.data.sources.synthetic import SyntheticSource
+
+    slow = SyntheticSource.load_unit
+    def load_unit(self, split, unit):
+        open(os.path.join(sys.argv[2], f"worker-{os.getpid()}"), "w").close()
+        time.sleep(2)
+        return slow(self, split, unit)
+    SyntheticSource.load_unit = load_unit
+    build_cache(SyntheticSource(num_scenes={"train": 400}, seed=1, chunk_size=20), "train",
+                sys.argv[1], num_workers=2, progress=False)
+""")
+
+
+def gone(pid: int) -> bool:
+    try:
+        return psutil.Process(pid).status() == psutil.STATUS_ZOMBIE
+    except psutil.NoSuchProcess:
+        return True
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM, signal.SIGKILL],
+                         ids=lambda s: s.name)
+def test_no_preprocessing_worker_survives_an_interrupted_build(tmp_path, sig):
+    script = tmp_path / "build.py"
+    script.write_text(INTERRUPTIBLE_BUILD)
+    marks = tmp_path / "marks"
+    marks.mkdir()
+    proc = spawn([str(script), str(tmp_path / "cache"), str(marks)], tmp_path)
+    deadline = time.monotonic() + 120
+    while len(list(marks.iterdir())) < 2:  # both workers are inside a unit
+        assert proc.poll() is None and time.monotonic() < deadline, "the build never started"
+        time.sleep(0.02)
+    workers = [int(p.name.split("-")[1]) for p in marks.iterdir()]
+    assert all(psutil.Process(w).ppid() == proc.pid for w in workers)
+    proc.send_signal(sig)
+    proc.wait(timeout=30)
+    end = time.monotonic() + 10
+    while not all(gone(w) for w in workers) and time.monotonic() < end:
+        time.sleep(0.05)
+    assert all(gone(w) for w in workers), f"workers {workers} outlived the build ({sig.name})"

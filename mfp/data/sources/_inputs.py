@@ -6,8 +6,14 @@ Bad input policy (`data.source.on_error`):
   names the file, the row (1-based line number, where there is one), the field and the fix.
 - `skip`: the file is left out; each skip is logged as a warning with the same message, counted,
   and written to a JSON report (one file per work unit, so parallel workers never share a file)
-  under `skip_report_dir`; `skip_report(split)` gathers them and logs a summary.
-Nothing is ever dropped silently: a reader either raises or records the skip.
+  under `skip_report_dir`; `skip_report(split)` gathers them and logs a summary. Reports name
+  inputs by their path relative to the data root, so a copied data set writes the same report.
+  A split where more than `max_skip_fraction` of the inputs were skipped is an error
+  (`SkipLimitError`): a data set that is mostly unreadable is a wrong `data.root` or a broken
+  download, not something to train on.
+Nothing is ever dropped silently: a reader either raises or records the skip. A failure other
+than bad content while reading a file (a MemoryError on a huge file, an OS error) is that file's
+error too (`ReadFailure`), under the same policy.
 """
 
 from __future__ import annotations
@@ -23,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mfp.data.locks import file_lock
+from mfp.data.locks import file_lock, remove_dead_temporaries, temporary_name
 
 log = logging.getLogger(__name__)
 
@@ -60,6 +66,9 @@ class InputError(ValueError):
         what = f"field '{field}' " if field else ""
         super().__init__(f"{where}: {what}{problem}. {fix}")
 
+    def __reduce__(self):  # the constructor's arguments, so the error survives a worker's pipe
+        return type(self), (self.path, self.problem, self.fix, self.row, self.field)
+
     @property
     def reason(self) -> str:
         """The message without the path (for skip reports, which store the file separately)."""
@@ -68,10 +77,36 @@ class InputError(ValueError):
         return f"{row}{what}{self.problem}"
 
 
+class ReadFailure(InputError):
+    """Reading an input failed for a reason other than its content (MemoryError, OSError, ...)."""
+
+    @classmethod
+    def of(cls, path, err: BaseException) -> ReadFailure:
+        if isinstance(err, MemoryError):
+            fix = ("The file is too large for the memory a preprocessing worker has: lower "
+                   "data.preprocess_workers or free memory; or set data.source.on_error=skip to "
+                   "leave it out (it is listed in the skip report)")
+        else:
+            fix = FIX_OR_SKIP
+        return cls(path, f"could not be read ({type(err).__name__}: {err})", fix)
+
+
+class SkipLimitError(ValueError):
+    """More of a split's inputs were skipped than `data.source.max_skip_fraction` allows."""
+
+
 def check_on_error(value: str) -> str:
     if value not in ON_ERROR:
         raise ValueError(f"data.source.on_error={value!r} is not one of {ON_ERROR}: 'raise' stops at "
                          "the first malformed file, 'skip' leaves it out and reports it")
+    return value
+
+
+def check_skip_fraction(value: float) -> float:
+    value = float(value)
+    if not 0.0 <= value <= 1.0:
+        raise ValueError(f"data.source.max_skip_fraction={value} must be within 0..1: the largest "
+                         "share of a split's inputs that on_error=skip may leave out (1 allows any)")
     return value
 
 
@@ -96,16 +131,21 @@ class SkipRecorder:
     """Runs per-file readers under the on_error policy and records what `skip` left out."""
 
     def __init__(self, on_error: str, report_dir: str | os.PathLike | None, source: str, split: str,
-                 key: str):
+                 key: str, root: str | os.PathLike | None = None):
         self.on_error = check_on_error(on_error)
         self.folder = None if report_dir is None else _report_folder(report_dir, source, split, key)
+        self.root = None if root is None else str(root)
         self.skipped: list[dict] = []
+
+    def _relative(self, path) -> str:
+        return str(path) if self.root is None else os.path.relpath(str(path), self.root)
 
     def run(self, path, fn: Callable[[], list]) -> list:
         """fn() for one input; under `skip` an `InputError` becomes a recorded skip.
 
         Every scene is validated here, so a value that slipped through a reader's checks (say,
         one that overflows float32) is this file's `InputError`, never a scene holding NaN.
+        Any other exception (a MemoryError on a huge file) becomes this file's `ReadFailure`.
         """
         try:
             scenes = fn()
@@ -118,16 +158,23 @@ class SkipRecorder:
         except InputError as err:
             if self.on_error == "raise":
                 raise
-            log.warning("skipping %s (data.source.on_error=skip): %s", path, err)
-            self.skipped.append({"file": str(path), "reason": err.reason})
-            return []
+            failure = err
+        except Exception as err:  # noqa: BLE001 - named after the file, raised or counted below
+            failure = ReadFailure.of(path, err)
+            if self.on_error == "raise":
+                raise failure from err
+        log.warning("skipping %s (data.source.on_error=skip): %s", path, failure)
+        self.skipped.append({"file": self._relative(path), "reason": failure.reason})
+        return []
 
     def flush(self, unit_key: str) -> None:
         """Write this unit's skips to the report folder (atomic, one file per unit); a unit
-        without skips removes the file a previous build of it may have left."""
+        without skips removes the file a previous build of it may have left. The file is named
+        after the unit's path relative to the data root, the same for any copy of the data."""
         if self.folder is None:
             return
-        target = self.folder / (hashlib.sha1(unit_key.encode()).hexdigest()[:16] + ".json")
+        name = hashlib.sha1(self._relative(unit_key).encode()).hexdigest()[:16]
+        target = self.folder / (name + ".json")
         if not self.skipped:
             target.unlink(missing_ok=True)
             return
@@ -183,9 +230,11 @@ def is_archive(path: str | os.PathLike) -> bool:
 def unpack_once(archive: str | os.PathLike, into: str | os.PathLike, key_param: str) -> Path:
     """Unpack a tar archive once into `into`/<name>-<size>-<mtime>/ and return that folder.
 
-    The folder is keyed by the archive's size and mtime (a replaced archive unpacks anew), made
-    in a temporary folder and renamed into place, and guarded by a lock, so concurrent processes
-    unpack it once and a killed unpack leaves nothing that looks finished.
+    The folder is keyed by the archive's size and mtime (a replaced archive unpacks anew; the
+    caches stay valid, as they are keyed by the unpacked files' content), made in a temporary
+    folder and renamed into place, and guarded by a lock, so concurrent processes unpack it once
+    and a killed unpack leaves nothing that looks finished (and its temporary folder is removed
+    by the next unpack).
     """
     archive = Path(archive)
     if into is None:
@@ -199,10 +248,10 @@ def unpack_once(archive: str | os.PathLike, into: str | os.PathLike, key_param: 
             break
     final = Path(into) / f"{stem}-{st.st_size}-{st.st_mtime_ns}"
     with file_lock(final.with_name(final.name + ".lock")):
+        remove_dead_temporaries(final.parent, final.name)  # unpacks that were killed
         if (final / ".complete").exists():
             return final
-        tmp = final.with_name(final.name + f".tmp-{os.getpid()}")
-        shutil.rmtree(tmp, ignore_errors=True)
+        tmp = temporary_name(final)
         tmp.mkdir(parents=True)
         log.info("unpacking %s into %s (once)", archive, final)
         try:
@@ -228,17 +277,31 @@ def find_csv_folder(root: Path, pattern: str = "*.csv") -> Path | None:
 
 
 class SkipReporting:
-    """Mixin for sources with `on_error`, `skip_report_dir`, `name` and `fingerprint(split)`.
+    """Mixin for sources with `root`, `on_error`, `skip_report_dir`, `max_skip_fraction`, `name`,
+    `fingerprint(split)` and `input_count(split)` (how many inputs a skip is counted against).
 
     `work_units` calls `_start_report(split)` in the parent; the key it stores travels to the
     workers with the pickled source, so every worker writes into the same build's folder.
     """
 
+    root: str | None
     on_error: str
     skip_report_dir: str | None
+    max_skip_fraction: float = 0.05
     name: str
 
+    def input_root(self) -> Path | None:
+        """The folder that input paths are reported (and fingerprinted) relative to."""
+        return None if self.root is None else Path(self.root).expanduser()
+
+    def input_count(self, split: str) -> int:
+        raise NotImplementedError
+
     def _start_report(self, split: str) -> None:
+        if self.on_error == "skip" and self.skip_report_dir is None:
+            raise ValueError("data.source.on_error=skip needs data.source.skip_report_dir, the "
+                             "folder where skipped inputs are listed (the workers' only way to "
+                             "count them); the data configs set it to ${paths.cache_dir}/skipped")
         keys = self.__dict__.setdefault("_report_keys", {})
         keys[split] = report_key(self.fingerprint(split))  # type: ignore[attr-defined]
 
@@ -247,10 +310,38 @@ class SkipReporting:
         if key is None:  # load_unit called directly, without work_units
             self._start_report(split)
             key = self.__dict__["_report_keys"][split]
-        return SkipRecorder(self.on_error, self.skip_report_dir, self.name, split, key)
+        return SkipRecorder(self.on_error, self.skip_report_dir, self.name, split, key,
+                            root=self.input_root())
+
+    def report_folder(self, split: str) -> Path | None:
+        """Where this configuration's skips of `split` are listed (None: nowhere)."""
+        if self.skip_report_dir is None:
+            return None
+        return _report_folder(self.skip_report_dir, self.name, split,
+                              report_key(self.fingerprint(split)))  # type: ignore[attr-defined]
 
     def skip_report(self, split: str) -> list[dict]:
         """The inputs `on_error=skip` left out of `split` (this configuration's build), with
         reasons; also logs a one-line summary."""
         return skip_report(self.skip_report_dir, self.name, split,
                            report_key(self.fingerprint(split)))  # type: ignore[attr-defined]
+
+    def skip_summary(self, split: str) -> dict:
+        """What the cache manifest records: {count, inputs, files: [{file, reason}, ...]}."""
+        skipped = self.skip_report(split)
+        return {"count": len(skipped), "inputs": self.input_count(split), "files": skipped}
+
+    def check_skips(self, split: str, summary: dict) -> None:
+        """Raise `SkipLimitError` if more than `max_skip_fraction` of the inputs were skipped."""
+        count, inputs = int(summary["count"]), int(summary["inputs"])
+        if count <= self.max_skip_fraction * inputs:
+            return
+        first = "; ".join(f"{r['file']}: {r['reason']}" for r in summary["files"][:3])
+        folder = self.report_folder(split)
+        where = f"the skip report in {folder}" if folder is not None else "the cache's manifest.json"
+        raise SkipLimitError(
+            f"{self.name}/{split}: {count} of {inputs} inputs ({100 * count / inputs:.1f} %) were "
+            f"skipped under data.source.on_error=skip, more than data.source.max_skip_fraction="
+            f"{self.max_skip_fraction:g} allows. First: {first} (all of them: {where}). Check "
+            "data.root and the download, fix or remove those files, or raise "
+            "data.source.max_skip_fraction if training on the rest is intended.")

@@ -47,6 +47,7 @@ from mfp.data.sources._inputs import (
     SkipReporting,
     check_coordinates,
     check_on_error,
+    check_skip_fraction,
     chunks,
     find_csv_folder,
     is_archive,
@@ -353,6 +354,7 @@ class ArgoverseSource(SkipReporting, SceneSource):
         files_per_unit: files per work unit (the unit of parallel preprocessing).
         on_error: `raise` or `skip` malformed files (see `mfp.data.sources._inputs`).
         skip_report_dir: where `skip` records what it left out.
+        max_skip_fraction: the largest share of a split's files `skip` may leave out.
         extract_dir: where an archive root is unpacked.
     """
 
@@ -364,7 +366,8 @@ class ArgoverseSource(SkipReporting, SceneSource):
                  radius: float | None = 50.0, max_neighbors: int | None = 64,
                  min_target_hist: int = 20, heading_min_dist: float = 0.5,
                  files_per_unit: int = 64, on_error: str = "raise",
-                 skip_report_dir: str | None = None, extract_dir: str | None = None):
+                 skip_report_dir: str | None = None, extract_dir: str | None = None,
+                 max_skip_fraction: float = 0.05):
         self.root = None if root is None else str(root)
         self.split_dirs = dict(OFFICIAL_SPLITS if splits is None else splits)
         self.split_file = split_file
@@ -376,6 +379,7 @@ class ArgoverseSource(SkipReporting, SceneSource):
         self.files_per_unit = int(files_per_unit)
         self.on_error = check_on_error(on_error)
         self.skip_report_dir = skip_report_dir
+        self.max_skip_fraction = check_skip_fraction(max_skip_fraction)
         self.extract_dir = extract_dir
         if not 1 <= self.min_target_hist <= self.timing.t_hist:
             raise ValueError(f"min_target_hist must be within 1..{self.timing.t_hist}")
@@ -464,6 +468,12 @@ class ArgoverseSource(SkipReporting, SceneSource):
         self._files[split] = files
         return files
 
+    def input_root(self) -> Path:
+        return self._root()  # the unpacked folder when data.root is an archive
+
+    def input_count(self, split: str) -> int:
+        return len(self.split_files(split))
+
     # ----------------------------------------------------------------------------- SceneSource
     def has_future(self, split: str) -> bool:
         return split not in self.unlabeled
@@ -497,6 +507,7 @@ class ArgoverseSource(SkipReporting, SceneSource):
             "labeled": self.has_future(split), "radius": self.radius,
             "max_neighbors": self.max_neighbors, "min_target_hist": self.min_target_hist,
             "heading_min_dist": self.heading_min_dist, "on_error": self.on_error,
+            "files_per_unit": self.files_per_unit,
             "timing": [self.timing.dt, self.timing.t_hist, self.timing.t_fut],
-            "files": file_list_fingerprint(self.split_files(split)),
+            "files": file_list_fingerprint(self.split_files(split), self._root()),
         }

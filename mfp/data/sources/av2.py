@@ -30,6 +30,7 @@ from mfp.data.sources._inputs import (
     SkipReporting,
     check_coordinates,
     check_on_error,
+    check_skip_fraction,
     chunks,
     select_neighbours,
 )
@@ -159,7 +160,7 @@ class Av2Source(SkipReporting, SceneSource):
         splits: split -> folder under root; every `scenario_*.parquet` below it is one scene.
         unlabeled_splits: splits with only the observed steps (the official test).
         radius, max_neighbors: neighbour selection at the current step (None: no limit).
-        files_per_unit, on_error, skip_report_dir: as for `ArgoverseSource`.
+        files_per_unit, on_error, skip_report_dir, max_skip_fraction: as for `ArgoverseSource`.
     """
 
     name = "av2"
@@ -169,7 +170,7 @@ class Av2Source(SkipReporting, SceneSource):
                  unlabeled_splits=("test",), radius: float | None = 50.0,
                  max_neighbors: int | None = 64, heading_min_dist: float = 0.5,
                  files_per_unit: int = 64, on_error: str = "raise",
-                 skip_report_dir: str | None = None):
+                 skip_report_dir: str | None = None, max_skip_fraction: float = 0.05):
         self.root = None if root is None else str(root)
         self.split_dirs = dict(splits or {"train": "train", "val": "val", "test": "test"})
         self.unlabeled = tuple(unlabeled_splits or ())
@@ -179,6 +180,7 @@ class Av2Source(SkipReporting, SceneSource):
         self.files_per_unit = int(files_per_unit)
         self.on_error = check_on_error(on_error)
         self.skip_report_dir = skip_report_dir
+        self.max_skip_fraction = check_skip_fraction(max_skip_fraction)
         self._files: dict[str, list[Path]] = {}
 
     def __getstate__(self):
@@ -207,6 +209,9 @@ class Av2Source(SkipReporting, SceneSource):
         self._files[split] = files
         return files
 
+    def input_count(self, split: str) -> int:
+        return len(self.split_files(split))
+
     def has_future(self, split: str) -> bool:
         return split not in self.unlabeled
 
@@ -230,6 +235,7 @@ class Av2Source(SkipReporting, SceneSource):
             "source": self.name, "reader_version": READER_VERSION, "split": split,
             "labeled": self.has_future(split), "radius": self.radius,
             "max_neighbors": self.max_neighbors, "heading_min_dist": self.heading_min_dist,
-            "on_error": self.on_error, "timing": [self.timing.dt, self.timing.t_hist, self.timing.t_fut],
-            "files": file_list_fingerprint(self.split_files(split)),
+            "on_error": self.on_error, "files_per_unit": self.files_per_unit,
+            "timing": [self.timing.dt, self.timing.t_hist, self.timing.t_fut],
+            "files": file_list_fingerprint(self.split_files(split), self.input_root()),
         }

@@ -3,7 +3,16 @@
 A source turns raw material (procedural seeds, CSV files, JSON tables) into `Scene`s. The cache
 never looks inside: it asks for the split's work units (picklable, e.g. a chunk index or a file
 path), hands them to worker processes one by one, and keys the result by `fingerprint(split)`,
-which must change whenever anything that changes the scenes changes (config values, input files).
+which must change whenever anything that changes the scenes or the work units changes (config
+values such as `files_per_unit`, input files).
+
+Input files enter the fingerprint by content identity (`file_list_fingerprint`): path relative
+to the data root, size and an xxh3-128 hash of the bytes. A data set copied with `cp -a`, freshly
+extracted from its archive or mounted elsewhere has the same fingerprint, and so reuses its
+caches; mtimes and absolute paths stay out. xxh3 rather than blake2b: the 2,600 files (233 MB)
+of the Argoverse 1 dev set hash in ~0.06 s against ~0.37 s (cryptographic strength is not needed
+to notice an edited file). Hashes are remembered per process while a file's stat is unchanged,
+as the fingerprint is asked for several times per run.
 """
 
 from __future__ import annotations
@@ -12,7 +21,8 @@ import os
 from abc import ABC, abstractmethod
 from collections.abc import Hashable, Sequence
 from dataclasses import dataclass
-from pathlib import Path
+
+import xxhash
 
 from mfp.data.batch import Scene
 
@@ -48,11 +58,45 @@ class SceneSource(ABC):
         """False for splits that ship without ground truth (benchmark test sets)."""
         return True
 
+    def skip_summary(self, split: str) -> dict | None:
+        """The inputs left out of `split` under on_error=skip, for the cache's manifest:
+        {count, inputs, files: [{file, reason}, ...]}; None for sources that never skip."""
+        return None
 
-def file_list_fingerprint(paths: Sequence[str | os.PathLike]) -> list[list]:
-    """[[name, size, mtime_ns], ...] for input files, so an edited or replaced file changes the key."""
+    def check_skips(self, split: str, summary: dict) -> None:
+        """Raise if `summary` (from `skip_summary`) shows more skipping than the source allows."""
+        return None
+
+
+# (path, device, inode, size, mtime, ctime) -> content hash, in this process. The ctime is there
+# because no one can set it back: an edit that restores size and mtime still misses the memo.
+_HASHES: dict[tuple, str] = {}
+
+
+def content_identity(path: str | os.PathLike, chunk: int = 1 << 22) -> tuple[int, str]:
+    """(size, xxh3-128 of the bytes as hex), the hash remembered while the file's stat holds."""
+    with open(path, "rb") as f:
+        st = os.fstat(f.fileno())
+        memo = (os.fspath(path), st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns, st.st_ctime_ns)
+        if memo not in _HASHES:
+            if st.st_size <= chunk:  # one read of the known size: no chunk-sized buffers
+                digest = xxhash.xxh3_128_hexdigest(f.read())
+            else:
+                h = xxhash.xxh3_128()
+                while block := f.read(chunk):
+                    h.update(block)
+                digest = h.hexdigest()
+            _HASHES[memo] = digest
+    return st.st_size, _HASHES[memo]
+
+
+def file_list_fingerprint(paths: Sequence[str | os.PathLike], root: str | os.PathLike) -> list[list]:
+    """[[path relative to root, size, content hash], ...]: an edited, replaced, added or renamed
+    file changes it; copying or moving the data set (`root` with it) does not."""
+    base = os.path.abspath(root) + os.sep
     out = []
     for p in paths:
-        st = Path(p).stat()
-        out.append([str(p), st.st_size, st.st_mtime_ns])
+        full = os.path.abspath(p)
+        rel = full[len(base):] if full.startswith(base) else os.path.relpath(full, base)
+        out.append([rel.replace(os.sep, "/"), *content_identity(full)])
     return out

@@ -33,6 +33,7 @@ from mfp.data.sources._inputs import (
     SkipReporting,
     check_coordinates,
     check_on_error,
+    check_skip_fraction,
 )
 from mfp.data.sources.base import SceneSource, Timing, file_list_fingerprint
 from mfp.data.tracks import scenes_from_tracks
@@ -139,7 +140,8 @@ class EthUcySource(SkipReporting, SceneSource):
         min_ped: a window counts only with more than this many full-window pedestrians.
         radius, max_neighbors: neighbour selection at the current frame (None: no limit).
         windows_per_unit: window starts per work unit (a file is split into several units).
-        on_error, skip_report_dir: as for `ArgoverseSource` (a skipped file skips all its units).
+        on_error, skip_report_dir, max_skip_fraction: as for `ArgoverseSource` (a skipped file
+            skips all its units and counts once).
     """
 
     name = "ethucy"
@@ -148,7 +150,8 @@ class EthUcySource(SkipReporting, SceneSource):
     def __init__(self, root: str | os.PathLike | None = None, fold: str = "eth", min_ped: int = 1,
                  radius: float | None = None, max_neighbors: int | None = 64,
                  heading_min_dist: float = 0.2, windows_per_unit: int = 256,
-                 on_error: str = "raise", skip_report_dir: str | None = None):
+                 on_error: str = "raise", skip_report_dir: str | None = None,
+                 max_skip_fraction: float = 0.05):
         if fold not in FOLDS:
             raise ValueError(f"data.fold={fold!r} is not an ETH/UCY fold; use one of {FOLDS}")
         self.root = None if root is None else str(root)
@@ -160,6 +163,7 @@ class EthUcySource(SkipReporting, SceneSource):
         self.windows_per_unit = int(windows_per_unit)
         self.on_error = check_on_error(on_error)
         self.skip_report_dir = skip_report_dir
+        self.max_skip_fraction = check_skip_fraction(max_skip_fraction)
         self.name = f"ethucy_{fold}"  # caches of different folds sit side by side
 
     @property
@@ -179,6 +183,9 @@ class EthUcySource(SkipReporting, SceneSource):
             raise FileNotFoundError(f"no .txt files in {folder}: data.root={self.root} should hold "
                                     f"the Social-GAN folds ({layout}); data.fold={self.fold}")
         return files
+
+    def input_count(self, split: str) -> int:
+        return len(self.split_files(split))
 
     def work_units(self, split: str) -> list[tuple[str, int, int]]:
         self._start_report(split)
@@ -209,7 +216,7 @@ class EthUcySource(SkipReporting, SceneSource):
             "min_ped": self.min_ped, "radius": self.radius, "max_neighbors": self.max_neighbors,
             "heading_min_dist": self.heading_min_dist, "windows_per_unit": self.windows_per_unit,
             "on_error": self.on_error, "timing": [self.timing.dt, self.timing.t_hist, self.timing.t_fut],
-            "files": file_list_fingerprint(self.split_files(split)),
+            "files": file_list_fingerprint(self.split_files(split), self.input_root()),
         }
 
 

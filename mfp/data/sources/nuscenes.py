@@ -43,6 +43,7 @@ from mfp.data.sources._inputs import (
     InputError,
     SkipReporting,
     check_on_error,
+    check_skip_fraction,
     chunks,
 )
 from mfp.data.sources.base import SceneSource, Timing, file_list_fingerprint
@@ -233,7 +234,8 @@ class NuScenesSource(SkipReporting, SceneSource):
         radius, max_neighbors: neighbour selection at the current sample (None: no limit).
         heading: "annotation" (box yaw) or "motion" (from positions).
         tokens_per_unit: challenge tokens per work unit.
-        on_error, skip_report_dir: as for `ArgoverseSource` (a bad token is skipped and counted).
+        on_error, skip_report_dir, max_skip_fraction: as for `ArgoverseSource` (a bad token is
+            skipped and counted).
     """
 
     name = "nuscenes"
@@ -243,7 +245,7 @@ class NuScenesSource(SkipReporting, SceneSource):
                  splits: dict | None = None, neighbor_categories=("vehicle.", "human."),
                  radius: float | None = None, max_neighbors: int | None = 64,
                  heading: str = "annotation", tokens_per_unit: int = 256, on_error: str = "raise",
-                 skip_report_dir: str | None = None):
+                 skip_report_dir: str | None = None, max_skip_fraction: float = 0.05):
         if heading not in ("annotation", "motion"):
             raise ValueError(f"data.source.heading={heading!r}: use 'annotation' or 'motion'")
         self.root = None if root is None else str(root)
@@ -260,6 +262,7 @@ class NuScenesSource(SkipReporting, SceneSource):
         self.tokens_per_unit = int(tokens_per_unit)
         self.on_error = check_on_error(on_error)
         self.skip_report_dir = skip_report_dir
+        self.max_skip_fraction = check_skip_fraction(max_skip_fraction)
 
     @property
     def configs(self) -> dict[str, str]:
@@ -300,6 +303,9 @@ class NuScenesSource(SkipReporting, SceneSource):
                              f"Set data.source.splits.{split} to one of those", field=name)
         return [str(t) for t in table[name]]
 
+    def input_count(self, split: str) -> int:
+        return len(self.tokens(split))
+
     def work_units(self, split: str) -> list[tuple[str, ...]]:
         self._start_report(split)
         return chunks(self.tokens(split), self.tokens_per_unit)
@@ -326,5 +332,6 @@ class NuScenesSource(SkipReporting, SceneSource):
             "max_neighbors": self.max_neighbors, "heading": self.heading,
             "tokens_per_unit": self.tokens_per_unit, "on_error": self.on_error,
             "timing": [self.timing.dt, self.timing.t_hist, self.timing.t_fut],
-            "files": file_list_fingerprint([tables / f"{n}.json" for n in TABLES] + [split_file]),
+            "files": file_list_fingerprint([tables / f"{n}.json" for n in TABLES] + [split_file],
+                                           self.input_root()),
         }

@@ -197,7 +197,8 @@ def test_skip_mode_counts_and_reports_every_malformed_file(tmp_path, caplog):
     write_csv(data / "1.csv", synthetic_rows())
     write_csv(data / "2.csv", synthetic_rows())
     src = ArgoverseSource(root=tmp_path, splits={"train": "train/data"}, on_error="skip",
-                          skip_report_dir=tmp_path / "skipped", files_per_unit=3)
+                          skip_report_dir=tmp_path / "skipped", files_per_unit=3,
+                          max_skip_fraction=1.0)  # 8 of 10 files are bad on purpose
     path = build_cache(src, "train", tmp_path / "cache", num_workers=2, progress=False)
     manifest = json.loads((path / "manifest.json").read_text())
     assert manifest["num_scenes"] == 2

@@ -189,3 +189,22 @@ def test_a_memory_error_is_that_files_error_or_a_counted_skip(tmp_path, av1_root
     skipped = json.loads((path / "manifest.json").read_text())["skipped"]
     assert skipped["count"] == 1 and "MemoryError" in skipped["files"][0]["reason"]
     assert sorted(scene_ids(path)) == sorted(set(IDS) - {"3861"})
+
+
+def test_the_argoverse_config_caps_skipping_in_prepare_data(tmp_path, av1_root, deadline):
+    import hydra
+    from omegaconf import OmegaConf
+
+    conf = Path(__file__).resolve().parents[2] / "conf" / "data" / "argoverse.yaml"
+    break_file(av1_root / "train" / "data" / "4791.csv")
+    cfg = OmegaConf.merge(
+        {"paths": {"cache_dir": str(tmp_path / "cache")}, "seed": 0},
+        {"data": OmegaConf.load(conf)},
+        {"data": {"root": str(av1_root), "preprocess_workers": 2,
+                  "source": {"on_error": "skip", "splits": {"train": "train/data"},
+                             "files_per_unit": 2}}})
+    dm = hydra.utils.instantiate(cfg.data, progress=False, _recursive_=True)
+    assert dm.source.max_skip_fraction == 0.05
+    with deadline(60), pytest.raises(SkipLimitError, match=r"1 of 6 inputs .*train/data/4791.csv"):
+        dm.prepare_data()
+    assert (tmp_path / "cache" / "skipped").is_dir()  # the config's report folder lists it

@@ -78,6 +78,22 @@ class Av1Sequence:
     agent: int  # code of the AGENT track
     xy: np.ndarray  # [R, 2] float64 city frame
 
+    def grid(self, steps: int) -> tuple[np.ndarray, np.ndarray]:
+        """Tracks on the time grid: positions [N, steps, 2] (zero where unobserved) and the
+        observed mask [N, steps]; rows are track codes, steps past `steps` are dropped."""
+        n = len(self.track_ids)
+        xy = np.zeros((n * steps, 2))  # the [n, steps] grid, flat: one scatter instead of two
+        valid = np.zeros(n * steps, bool)
+        at = self.track * steps + self.step
+        keep = self.step < steps
+        if keep.all():
+            xy[at] = self.xy
+        else:
+            at = at[keep]
+            xy[at] = self.xy[keep]
+        valid[at] = True
+        return xy.reshape(n, steps, 2), valid.reshape(n, steps)
+
 
 def _fix_for(path) -> str:
     return (f"Fix or remove {Path(path).name}, or set data.source.on_error=skip to leave such files "
@@ -306,18 +322,7 @@ def sequence_to_scene(seq: Av1Sequence, timing: Timing, labeled: bool, radius: f
     if n_steps < t_h:
         raise InputError(seq.path, f"has {n_steps} distinct timestamps, fewer than the {t_h} observed "
                          "steps a sequence needs", _fix_for(seq.path), field="TIMESTAMP")
-    n = len(seq.track_ids)
-    xy = np.zeros((n * t_total, 2))  # the [n, t_total] grid, flat: one scatter instead of two
-    valid = np.zeros(n * t_total, bool)
-    at = seq.track * t_total + seq.step
-    keep = seq.step < t_total
-    if keep.all():
-        xy[at] = seq.xy
-    else:
-        at = at[keep]
-        xy[at] = seq.xy[keep]
-    valid[at] = True
-    xy, valid = xy.reshape(n, t_total, 2), valid.reshape(n, t_total)
+    xy, valid = seq.grid(t_total)
     a = seq.agent
     observed = int(valid[a, :t_h].sum())
     if not valid[a, t_h - 1] or observed < min_target_hist:

@@ -31,6 +31,13 @@ class SceneSource(ABC):
 
     name: str = "source"
     timing: Timing
+    # How raw tracks become a scene, for code that cuts scenes outside the reader (a deployed
+    # `mfp.Predictor`): neighbours observed at the current step within `radius` of the target,
+    # nearest first, at most `max_neighbors` (None: no limit); the target's heading from its
+    # motion over at least `heading_min_dist` metres (inf: taken from annotations).
+    radius: float | None = None
+    max_neighbors: int | None = None
+    heading_min_dist: float = 0.5
 
     @abstractmethod
     def work_units(self, split: str) -> Sequence[Hashable]:

@@ -1,0 +1,180 @@
+"""mfp.Predictor: a checkpoint of `mfp.run` predicts raw global tracks exactly as task=predict does."""
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mfp import Prediction, Predictor
+from mfp.data.sources.argoverse import read_sequence
+from mfp.predictor import InputRules, PredictorInputError
+
+REPO = Path(__file__).resolve().parents[1]
+SAMPLE = REPO.parent / "shared" / "data" / "argoverse1_forecasting_sample" / "forecasting_sample"
+IDS = ["2645", "3700", "3828", "3861", "4791"]
+
+
+def _mfp_run(args: list[str], cwd: Path) -> None:
+    env = dict(os.environ, WANDB_MODE="offline", PYTHONPATH=str(REPO))
+    proc = subprocess.run([sys.executable, "-m", "mfp.run", *args], cwd=cwd, env=env,
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, f"mfp.run {' '.join(args)} failed:\n{proc.stderr[-4000:]}"
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    """A tiny Argoverse 1 model trained on the real sample CSVs, and task=predict's output for
+    all five files (one scene per batch, as a deployed predictor sees them)."""
+    if not SAMPLE.exists():
+        pytest.skip(f"{SAMPLE} is absent: the real sample lives in ../shared/data beside the clone")
+    tmp = tmp_path_factory.mktemp("predictor")
+    root = tmp / "csvs"
+    root.mkdir()
+    for i in IDS:
+        shutil.copy(SAMPLE / "data" / f"{i}.csv", root / f"{i}.csv")
+    split = tmp / "split.json"
+    split.write_text(json.dumps({"train": IDS[:3], "val": IDS[3:], "test": IDS}))
+    common = ["data=argoverse", f"data.root={root}", f"data.source.split_file={split}",
+              "data.batch_size=2", "data.eval_batch_size=1", "data.preprocess_workers=0",
+              "model.net.hidden=16", "model.net.heads=2", "model.net.temporal_layers=1",
+              "model.net.social_layers=1", "model.net.mode_layers=1", "logger=csv",
+              "callbacks.progress_bar=null", "trainer.enable_progress_bar=false",
+              "trainer.enable_model_summary=false", "print_config=false",
+              f"paths.cache_dir={tmp / 'cache'}", f"paths.log_dir={tmp / 'logs'}"]
+    _mfp_run([*common, "trainer.max_epochs=1", f"hydra.run.dir={tmp / 'train'}"], cwd=tmp)
+    ckpt = tmp / "train" / "checkpoints" / "last.ckpt"
+    _mfp_run([*common, "task=predict", f"ckpt_path={ckpt}", f"hydra.run.dir={tmp / 'predict'}"],
+             cwd=tmp)
+    return ckpt, np.load(tmp / "predict" / "predictions.npz"), root
+
+
+def _tracks(path: Path, steps: int = 20):
+    seq = read_sequence(path)
+    xy, valid = seq.grid(steps)
+    return xy, valid, seq.track_type, seq.agent
+
+
+def test_predictor_reproduces_task_predict_bit_for_bit(trained):
+    ckpt, written, root = trained
+    predictor = Predictor.from_checkpoint(ckpt)
+    by_id = {str(s): i for i, s in enumerate(written["scene_id"])}
+    assert sorted(by_id) == sorted(IDS)
+    for sid in IDS:
+        xy, valid, types, agent = _tracks(root / f"{sid}.csv")
+        pred = predictor.predict(xy, valid, agent_type=types, target=agent, scene_id=sid)
+        assert isinstance(pred, Prediction) and pred.scene_id == sid
+        np.testing.assert_array_equal(pred.traj, written["traj"][by_id[sid]])
+        np.testing.assert_array_equal(pred.probs, written["probs"][by_id[sid]])
+
+
+def test_batched_prediction_matches_one_scene_at_a_time(trained):
+    ckpt, _, root = trained
+    predictor = Predictor.from_checkpoint(ckpt, batch_size=5)
+    scenes = []
+    for sid in IDS:
+        xy, valid, types, agent = _tracks(root / f"{sid}.csv")
+        scenes.append(dict(positions=xy, valid=valid, agent_type=types, target=agent,
+                           scene_id=sid))
+    batched = predictor.predict_many(scenes)
+    assert [p.scene_id for p in batched] == IDS
+    for p, s in zip(batched, scenes):
+        single = predictor.predict(**s)
+        # padding to the largest scene of the batch changes the GEMM shapes, not the function
+        np.testing.assert_allclose(p.traj, single.traj, atol=1e-4)
+        np.testing.assert_allclose(p.probs, single.probs, atol=1e-5)
+        assert p.traj.shape == (6, 30, 2) and abs(float(p.probs.sum()) - 1) < 1e-5
+
+
+def test_outputs_follow_the_tracks_frame(trained):
+    """Moving every track by the same offset moves the predictions by it: the output is in the
+    caller's global frame, not the target-centric one."""
+    ckpt, _, root = trained
+    predictor = Predictor.from_checkpoint(ckpt)
+    xy, valid, types, agent = _tracks(root / "3700.csv")
+    base = predictor.predict(xy, valid, agent_type=types, target=agent)
+    shifted = predictor.predict(np.where(valid[..., None], xy + [1000.0, -500.0], 0.0), valid,
+                                agent_type=types, target=agent)
+    np.testing.assert_allclose(shifted.traj - base.traj, np.broadcast_to([1000.0, -500.0],
+                               base.traj.shape), atol=1e-3)
+    np.testing.assert_allclose(shifted.probs, base.probs, atol=1e-5)
+
+
+def _toy_predictor() -> Predictor:
+    from mfp.model import MFPNet
+
+    net = MFPNet(hidden=16, heads=2, temporal_layers=1, social_layers=1, mode_layers=1,
+                 t_h=20, t_f=30, num_modes=6)
+    return Predictor(net, InputRules(t_hist=20, t_fut=30, dt=0.1, radius=50.0, max_neighbors=8))
+
+
+def _straight(a: int = 3, t: int = 20) -> np.ndarray:
+    steps = np.arange(t, dtype=np.float64)
+    return np.stack([np.stack([steps * 1.0 + 5 * i, np.full(t, 2.0 * i)], -1)
+                     for i in range(a)])
+
+
+@pytest.mark.parametrize("case, match", [
+    ("two_dims", "expected \\[A, T, 2\\]"),
+    ("three_coords", "expected \\[A, T, 2\\]"),
+    ("short", "fewer than the 20 observed steps"),
+    ("nan_observed", "non-finite position at observed step"),
+    ("mask_shape", "valid has shape"),
+    ("target_row", "not an agent row"),
+    ("target_unobserved", "not observed at the current"),
+    ("agent_type_name", "is not one of"),
+    ("agent_type_count", "agent_type has 2 entries"),
+])
+def test_bad_tracks_are_refused_with_the_reason(case, match):
+    predictor = _toy_predictor()
+    xy, valid, kw = _straight(), np.ones((3, 20), bool), {}
+    if case == "two_dims":
+        xy = xy[0]
+    elif case == "three_coords":
+        xy = np.concatenate([xy, xy[..., :1]], -1)
+    elif case == "short":
+        xy, valid = xy[:, :12], valid[:, :12]
+    elif case == "nan_observed":
+        xy[1, 7] = np.nan
+    elif case == "mask_shape":
+        valid = valid[:, :10]
+    elif case == "target_row":
+        kw["target"] = 3
+    elif case == "target_unobserved":
+        valid[0, -1] = False
+    elif case == "agent_type_name":
+        kw["agent_type"] = ["vehicle", "spaceship", "vehicle"]
+    elif case == "agent_type_count":
+        kw["agent_type"] = ["vehicle", "vehicle"]
+    with pytest.raises(PredictorInputError, match=match):
+        predictor.predict(xy, valid, **kw)
+
+
+def test_unobserved_steps_may_hold_nan_and_longer_tracks_use_the_last_steps():
+    predictor = _toy_predictor()
+    xy, valid = _straight(t=20), np.ones((3, 20), bool)
+    ref = predictor.predict(xy, valid)
+    holes = xy.copy()
+    holes[2, :5] = np.nan
+    gap_valid = valid.copy()
+    gap_valid[2, :5] = False
+    with_gap = predictor.predict(holes, None)  # valid defaults to the finite steps
+    assert np.isfinite(with_gap.traj).all()
+    np.testing.assert_array_equal(with_gap.traj, predictor.predict(holes, gap_valid).traj)
+    longer = np.concatenate([np.full((3, 7, 2), 123.0), xy], 1)
+    np.testing.assert_array_equal(predictor.predict(longer).traj, ref.traj)
+
+
+def test_a_checkpoint_without_a_run_config_is_refused_with_the_fix(tmp_path):
+    import torch
+
+    from mfp.checkpoints import CheckpointMismatchError
+
+    path = tmp_path / "bare.ckpt"
+    torch.save({"state_dict": {}}, path)
+    with pytest.raises(CheckpointMismatchError, match="carries no run config"):
+        Predictor.from_checkpoint(path)

@@ -19,6 +19,7 @@ task: train            # train | eval | predict | bench | export
 run_name: mfp          # names the run directory and the dashboard run
 seed: 42
 ckpt_path: null        # eval/predict: a checkpoint; train: `last` or a path resumes
+ckpt_check: error      # resuming on other train/val data than the checkpoint's: error | warn
 optimized_metric: ${data.main_metric}   # what a sweeper minimises
 tags: [default]
 print_config: true

@@ -18,6 +18,7 @@ import lightning as L
 from hydra import compose, initialize_config_dir
 from hydra.core.global_hydra import GlobalHydra
 from hydra.core.hydra_config import HydraConfig
+from lightning.pytorch.loggers import TensorBoardLogger
 from omegaconf import DictConfig, OmegaConf, open_dict
 from torch import nn
 
@@ -26,6 +27,7 @@ from mfp.callbacks import RunInfo
 from mfp.checkpoints import AtomicCheckpointIO, load_weights
 from mfp.data.corruption import Corruption
 from mfp.data.datamodule import TrajectoryDataModule
+from mfp.loggers import ResumableCSVLogger
 
 __all__ = ["CONF_DIR", "compose_config", "build_datamodule", "build_net", "build_module",
            "build_callbacks", "build_loggers", "build_trainer", "load_weights"]
@@ -65,11 +67,11 @@ def build_corruption(cfg: DictConfig, dt: float) -> Corruption | None:
     return corruption if corruption.active else None
 
 
-def build_datamodule(cfg: DictConfig) -> TrajectoryDataModule:
+def build_datamodule(cfg: DictConfig, roles: Sequence[str] | None = None) -> TrajectoryDataModule:
     """`cfg.data` instantiated (not yet prepared or set up), with `eval.corruption` on its
-    evaluation loaders."""
+    evaluation loaders, serving only `roles` (train / val / test / predict; None: all)."""
     source = hydra.utils.instantiate(cfg.data.source)
-    return hydra.utils.instantiate(cfg.data, source=source,
+    return hydra.utils.instantiate(cfg.data, source=source, roles=roles,
                                    corruption=build_corruption(cfg, source.timing.dt))
 
 
@@ -96,14 +98,17 @@ def build_net(cfg: DictConfig, datamodule: TrajectoryDataModule) -> nn.Module:
     return hydra.utils.instantiate(net_cfg)
 
 
-def build_module(cfg: DictConfig, datamodule: TrajectoryDataModule, net: nn.Module):
-    """The training module of `cfg.model` around `net`, with its loss (`scale: auto` is the
-    training split's future std, so the data module must be set up for fit)."""
+def build_module(cfg: DictConfig, datamodule: TrajectoryDataModule, net: nn.Module,
+                 loss_scale: Sequence[float] | None = None):
+    """The training module of `cfg.model` around `net`, with its loss. `scale: auto` is the
+    training split's future std (the data module set up for fit), else `loss_scale` (what a
+    checkpoint recorded of its training data), else unit."""
     loss_cfg = OmegaConf.to_container(cfg.model.loss, resolve=True)
-    if loss_cfg.get("scale") == "auto":  # the training split's future spread, unit where none
+    if loss_cfg.get("scale") == "auto":
         train = datamodule.datasets.get("train")
         std = train.future_std() if train is not None else None
-        loss_cfg["scale"] = list(std) if std is not None else [1.0, 1.0]
+        std = std if std is not None else loss_scale
+        loss_cfg["scale"] = [float(v) for v in std] if std is not None else [1.0, 1.0]
     if loss_cfg.get("dt") is None:  # absent or null: the data set's step
         loss_cfg["dt"] = datamodule.timing.dt
     loss = hydra.utils.instantiate(loss_cfg)
@@ -122,17 +127,25 @@ def build_callbacks(cfg: DictConfig, run_info: dict) -> list[L.Callback]:
     return callbacks
 
 
-def build_loggers(cfg: DictConfig, out: Path, resume_id: str | None = None) -> list:
-    """`cfg.logger` instantiated; a wandb run resumes `resume_id` (the checkpoint's) or keeps
-    one id per run directory."""
+def build_loggers(cfg: DictConfig, out: Path, resume_id: str | None = None,
+                  resume_step: int | None = None) -> list:
+    """`cfg.logger` instantiated. Resuming from a checkpoint at global step `resume_step`, the
+    run's history continues: wandb resumes `resume_id` (the checkpoint's; otherwise one id per
+    run directory), the CSV log keeps its rows up to that step, TensorBoard purges the events
+    logged after it."""
     loggers = []
     for name, lg in (cfg.get("logger") or {}).items():
         if lg is None or "_target_" not in lg:
             continue
-        kwargs = {}
+        kwargs: dict = {}
+        cls = hydra.utils.get_class(lg["_target_"])
         if name == "wandb":
             kwargs["id"] = lg.get("id") or resume_id or _wandb_id(out)
             kwargs["resume"] = "allow"
+        elif issubclass(cls, ResumableCSVLogger):
+            kwargs["resume_step"] = resume_step
+        elif issubclass(cls, TensorBoardLogger) and resume_step is not None:
+            kwargs["purge_step"] = int(resume_step) + 1
         loggers.append(hydra.utils.instantiate(lg, **kwargs))
     return loggers
 

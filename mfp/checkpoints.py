@@ -1,27 +1,31 @@
-"""Checkpoint IO: safe loading, the checks that refuse a checkpoint of other data or another
-model, atomic writes, and loading a network's weights.
+"""Checkpoint IO: safe loading, the checks that decide whether a run can use a checkpoint,
+atomic writes, and loading a network's weights.
 
 Every checkpoint carries, under `checkpoint["mfp"]` (written by `mfp.callbacks.RunInfo`), the
-composed config, the git revision, the cache keys of the data it was trained on and the wandb
-run id. Resuming (`ckpt_path=last`) or evaluating checks those keys against the current data and
-refuses, naming both keys, when the checkpoint was made from a different cache (another
-preprocessing config or other input files), and refuses weights that do not fit the configured
-model, naming the parameters and the model settings that differ. Checkpoints are read with
-`weights_only=True` (no pickled code runs); besides the weights they carry every RNG state and
-the training order's position (see `TrajectoryLitModule.on_save_checkpoint` and
-`TrajectoryDataModule.state_dict`).
+composed config, the git revision, the input spec of its data (what shapes the scenes: source,
+reader version, timing, neighbour and heading rules, modes), the cache keys of its data, the
+patch loss's scale and the wandb run id. `check_checkpoint` says what a run may do with it:
+evaluate, predict, plot, bench or export on any data with the same input spec and the same
+model settings; resume training only on the same train and val data (cache keys, which follow
+the files' content, not their location). Checkpoints are read with `weights_only=True` (no
+pickled code runs); besides the weights they carry every RNG state and the training order's
+position (see `TrajectoryLitModule.on_save_checkpoint` and `TrajectoryDataModule.state_dict`).
 """
 
 from __future__ import annotations
 
+import logging
 import os
 from pathlib import Path
 
+import hydra
 import torch
 import yaml
 from lightning.pytorch.plugins.io import TorchCheckpointIO
+from omegaconf import OmegaConf
 from torch import nn
 
+log = logging.getLogger(__name__)
 NET_PREFIX = "net."  # the network's weights inside a TrajectoryLitModule's state_dict
 
 
@@ -106,11 +110,19 @@ def _weight_problems(state: dict, own: dict) -> list[str]:
     return parts
 
 
-def _config_differences(saved_yaml: str | None, now_yaml: str | None, section: str) -> list[str]:
-    """`key: saved -> now` for the leaves of `section` that differ between two composed configs."""
+def _section(config_yaml: str | None, section: str):
+    node = yaml.safe_load(config_yaml or "") or {}
+    for part in section.split("."):
+        node = node.get(part) if isinstance(node, dict) else None
+    return node
+
+
+def _config_differences(saved_yaml: str | None, now_yaml: str | None, section: str,
+                        ignore: tuple[str, ...] = ()) -> list[str]:
+    """`key: saved -> now` for the leaves of `section` (dotted, e.g. `model.net`) that differ
+    between two composed configs, leaving out the leaves named in `ignore`."""
     try:
-        saved = (yaml.safe_load(saved_yaml or "") or {}).get(section)
-        now = (yaml.safe_load(now_yaml or "") or {}).get(section)
+        saved, now = _section(saved_yaml, section), _section(now_yaml, section)
     except (yaml.YAMLError, AttributeError):
         return []
 
@@ -123,7 +135,8 @@ def _config_differences(saved_yaml: str | None, now_yaml: str | None, section: s
 
     a, b = dict(leaves(saved, section)), dict(leaves(now, section))
     return [f"{k}: {a.get(k, '<unset>')} in the checkpoint, {b.get(k, '<unset>')} now"
-            for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)]
+            for k in sorted(set(a) | set(b))
+            if a.get(k) != b.get(k) and k.rsplit(".", 1)[-1] not in ignore]
 
 
 def _mismatch(path, parts: list[str], saved_config: str | None = None,
@@ -164,21 +177,84 @@ def check_model(path: str, ckpt: dict, module: nn.Module, info: dict | None,
         raise _mismatch(path, parts, (info or {}).get("config"), run_info.get("config"))
 
 
-def check_checkpoint(path: str, run_info: dict, module: nn.Module | None = None) -> dict:
-    """The checkpoint's run info, after checking it was made from the same data caches and, when
-    `module` is given, that its weights fit that module."""
+# The settings behind each entry of a data module's input spec: what to set so that the data
+# reads into scenes like those the checkpoint was trained on.
+INPUT_SETTINGS = {
+    "source": "data=<the data set it was trained on>",
+    "reader_version": "a checkpoint trained with this version of the reader (retrain)",
+    "dt": "the data set's timing (data=...)", "t_hist": "the data set's timing (data=...)",
+    "t_fut": "the data set's timing (data=...)", "radius": "data.source.radius",
+    "max_neighbors": "data.source.max_neighbors", "min_target_hist": "data.source.min_target_hist",
+    "heading_min_dist": "data.source.heading_min_dist", "num_modes": "data.num_modes",
+}
+# Model settings that change neither the weights' meaning nor the outputs at inference
+INFERENCE_NEUTRAL = ("dropout",)
+
+
+def saved_input_spec(info: dict) -> dict | None:
+    """The input spec a checkpoint was trained with: recorded in it, or, for a checkpoint that
+    predates the record, derived from its stored config (the source is built, nothing read)."""
+    if isinstance(info.get("inputs"), dict):
+        return dict(info["inputs"])
+    try:
+        cfg = OmegaConf.create(yaml.safe_load(info.get("config") or ""))
+        source = hydra.utils.instantiate(cfg.data.source)
+        num_modes = cfg.data.get("num_modes") or max(cfg.data.ks)
+    except Exception:  # noqa: BLE001 - a config this version cannot build: nothing to compare
+        return None
+    return {**source.input_spec(), "num_modes": int(num_modes)}
+
+
+def input_differences(saved: dict | None, now: dict | None) -> list[str]:
+    """`key: saved in the checkpoint, now here (set ...)` for every input-spec entry that differs."""
+    if not saved or not now:
+        return []
+    return [f"{k}: {saved.get(k)} in the checkpoint, {now.get(k)} now "
+            f"(set {INPUT_SETTINGS.get(k, k)})"
+            for k in sorted(set(saved) | set(now)) if saved.get(k) != now.get(k)]
+
+
+def check_checkpoint(path: str, run_info: dict, module: nn.Module | None = None, *,
+                     resume: bool = False, policy: str = "error") -> dict:
+    """The checkpoint's run info, after checking that this run can use it.
+
+    Every task: the weights fit `module` (when given), the model settings are those it was
+    trained with (all but `INFERENCE_NEUTRAL`), and this run's data reads into the same kind of
+    scenes (`input_spec`: source, reader version, timing, neighbour and heading rules, modes);
+    a difference is an error naming the key, both values and the setting to change. Other data
+    (another folder, another split) is one log line: evaluating a checkpoint on new data is what
+    it is for. Resuming training (`resume`) also needs the same train and val data, judged by
+    their cache keys (content, not location); `policy="warn"` (`ckpt_check=warn`) makes that a
+    warning.
+    """
     ckpt = load_checkpoint(path)
-    info = ckpt.get("mfp")
+    info = ckpt.get("mfp") if isinstance(ckpt, dict) else None
     if module is not None:
         check_model(path, ckpt, module, info, run_info)
-    if info is None:
+    if not info:
         return {}
-    saved, now = info.get("cache_keys", {}), run_info.get("cache_keys", {})
-    for split in [s for s in saved if s in now]:  # train first: the split that matters most
-        if saved[split] != now[split]:
-            raise CheckpointMismatchError(
-                f"checkpoint {path} was trained on a different '{split}' cache (key "
-                f"{saved[split][:16]}) than this run's data (key {now[split][:16]}): the data "
-                "config or its input files changed. Use the same data settings as that run, or "
-                "start a new run without ckpt_path")
+    problems = input_differences(saved_input_spec(info), run_info.get("inputs"))
+    model = _config_differences(info.get("config"), run_info.get("config"), "model.net",
+                                ignore=INFERENCE_NEUTRAL)
+    if problems or model:
+        parts = ([f"its inputs differ from this run's data: {'; '.join(problems)}"] if problems
+                 else []) + ([f"the model settings differ: {'; '.join(model)}"] if model else [])
+        raise CheckpointMismatchError(
+            f"checkpoint {path} cannot be used on this run: {'. '.join(parts)}. Use the settings "
+            "it was trained with, or start a new run without ckpt_path")
+    saved, now = info.get("cache_keys") or {}, run_info.get("cache_keys") or {}
+    if resume:
+        other = [s for s in ("train", "val") if s in saved and s in now and saved[s] != now[s]]
+        if other:
+            msg = (f"checkpoint {path} was trained on different {' and '.join(other)} data (cache "
+                   + ", ".join(f"{s} {saved[s][:12]} there, {now[s][:12]} here" for s in other)
+                   + "): the data's files or settings changed since")
+            if policy != "warn":
+                raise CheckpointMismatchError(
+                    f"{msg}. Resume with the same data, start a new run without ckpt_path, or "
+                    "set ckpt_check=warn to resume on this data anyway")
+            log.warning("%s; resuming anyway (ckpt_check=warn)", msg)
+    elif any(now.get(s) != k for s, k in saved.items()):
+        log.info("checkpoint %s was trained on other data than this run's (%s); using it on this "
+                 "run's data", path, ", ".join(sorted(saved)))
     return info

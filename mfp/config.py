@@ -47,6 +47,17 @@ class Filter(str, Enum):
     none = "none"
 
 
+class CheckpointCheck(str, Enum):
+    """What resuming (`task=train ckpt_path=...`) does when the checkpoint's train or val data
+    differs from this run's: refuse (`error`) or resume anyway with a warning (`warn`)."""
+
+    def __str__(self) -> str:
+        return self.value
+
+    error = "error"
+    warn = "warn"
+
+
 @dataclass
 class MFPNetSchema:
     """Fields of `mfp.model.network.MFPNet` set from config (T_h, T_f, K come from the data)."""
@@ -90,6 +101,7 @@ class ConfigSchema:
     run_name: str = "mfp"
     seed: int = 42
     ckpt_path: Any = None
+    ckpt_check: CheckpointCheck = CheckpointCheck.error
     optimized_metric: Any = None
     tags: list[str] = field(default_factory=lambda: ["default"])
     print_config: bool = True

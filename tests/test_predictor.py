@@ -1,56 +1,27 @@
 """mfp.Predictor: a checkpoint of `mfp.run` predicts raw global tracks exactly as task=predict does."""
 
-import json
-import os
-import shutil
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import mfp_run
 
 from mfp import Prediction, Predictor
 from mfp.data.sources.argoverse import read_sequence
 from mfp.predictor import InputRules, PredictorInputError
 
-REPO = Path(__file__).resolve().parents[1]
-SAMPLE = REPO.parent / "shared" / "data" / "argoverse1_forecasting_sample" / "forecasting_sample"
 IDS = ["2645", "3700", "3828", "3861", "4791"]
 
 
-def _mfp_run(args: list[str], cwd: Path) -> None:
-    env = dict(os.environ, WANDB_MODE="offline", PYTHONPATH=str(REPO))
-    proc = subprocess.run([sys.executable, "-m", "mfp.run", *args], cwd=cwd, env=env,
-                          capture_output=True, text=True, timeout=300)
-    assert proc.returncode == 0, f"mfp.run {' '.join(args)} failed:\n{proc.stderr[-4000:]}"
-
-
 @pytest.fixture(scope="module")
-def trained(tmp_path_factory):
-    """A tiny Argoverse 1 model trained on the real sample CSVs, and task=predict's output for
-    all five files (one scene per batch, as a deployed predictor sees them)."""
-    if not SAMPLE.exists():
-        pytest.skip(f"{SAMPLE} is absent: the real sample lives in ../shared/data beside the clone")
-    tmp = tmp_path_factory.mktemp("predictor")
-    root = tmp / "csvs"
-    root.mkdir()
-    for i in IDS:
-        shutil.copy(SAMPLE / "data" / f"{i}.csv", root / f"{i}.csv")
-    split = tmp / "split.json"
-    split.write_text(json.dumps({"train": IDS[:3], "val": IDS[3:], "test": IDS}))
-    common = ["data=argoverse", f"data.root={root}", f"data.source.split_file={split}",
-              "data.batch_size=2", "data.eval_batch_size=1", "data.preprocess_workers=0",
-              "model.net.hidden=16", "model.net.heads=2", "model.net.temporal_layers=1",
-              "model.net.social_layers=1", "model.net.mode_layers=1", "logger=csv",
-              "callbacks.progress_bar=null", "trainer.enable_progress_bar=false",
-              "trainer.enable_model_summary=false", "print_config=false",
-              f"paths.cache_dir={tmp / 'cache'}", f"paths.log_dir={tmp / 'logs'}"]
-    _mfp_run([*common, "trainer.max_epochs=1", f"hydra.run.dir={tmp / 'train'}"], cwd=tmp)
-    ckpt = tmp / "train" / "checkpoints" / "last.ckpt"
-    _mfp_run([*common, "task=predict", f"ckpt_path={ckpt}", f"hydra.run.dir={tmp / 'predict'}"],
-             cwd=tmp)
-    return ckpt, np.load(tmp / "predict" / "predictions.npz"), root
+def trained(av1_sample_run):
+    """The tiny real-data model and task=predict's output for all five files (one scene per
+    batch, as a deployed predictor sees them)."""
+    run = av1_sample_run
+    out = run.tmp / "predict_all"
+    mfp_run([*run.overrides(), "task=predict", f"ckpt_path={run.ckpt}", f"hydra.run.dir={out}"],
+            cwd=run.tmp)
+    return run.ckpt, np.load(out / "predictions.npz"), run.root
 
 
 def _tracks(path: Path, steps: int = 20):

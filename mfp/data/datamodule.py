@@ -22,6 +22,7 @@ from __future__ import annotations
 import logging
 import math
 import os
+from collections.abc import Sequence
 from pathlib import Path
 
 import lightning as L
@@ -35,6 +36,7 @@ from mfp.data.sources.base import SceneSource
 
 log = logging.getLogger(__name__)
 
+ROLES = ("train", "val", "test", "predict")
 STAGE_SPLITS = {"fit": ("train", "val"), "validate": ("val",), "test": ("test",), "predict": ("predict",)}
 
 
@@ -175,6 +177,9 @@ class TrajectoryDataModule(L.LightningDataModule):
         seed: seed of the training order.
         corruption: corrupts the histories of val/test/predict batches (`eval.corruption`);
             never applied to training batches.
+        roles: the roles this module serves (train, val, test, predict; None: all four). A task
+            passes the ones it uses, so only their splits are read and cached: predicting a
+            test-only folder needs no train split, and evaluating builds no training cache.
     """
 
     def __init__(self, source: SceneSource, cache_dir: str | os.PathLike = "data/cache",
@@ -186,7 +191,7 @@ class TrajectoryDataModule(L.LightningDataModule):
                  main_metric: str | None = None, root: str | os.PathLike | None = None,
                  fold: str | None = None,
                  bucket_by_size: bool = True, seed: int = 0,
-                 corruption: Corruption | None = None):
+                 corruption: Corruption | None = None, roles: Sequence[str] | None = None):
         super().__init__()
         self.bucket_by_size = bool(bucket_by_size)
         self.seed = int(seed)
@@ -208,6 +213,11 @@ class TrajectoryDataModule(L.LightningDataModule):
         self.augment_rotation = bool(augment_rotation)
         self.splits = {"train": "train", "val": "val", "test": "test", "predict": "test"}
         self.splits.update(dict(splits or {}))
+        if roles is not None:
+            unknown = sorted(set(roles) - set(ROLES))
+            if unknown:
+                raise ValueError(f"roles {unknown} are not among {list(ROLES)}")
+            self.splits = {r: s for r, s in self.splits.items() if r in roles}
         self.pin_memory = bool(pin_memory)
         self.verify = verify
         self.persistent_workers = bool(persistent_workers)
@@ -230,6 +240,12 @@ class TrajectoryDataModule(L.LightningDataModule):
                 names.append(split)
         return names
 
+    def input_spec(self) -> dict:
+        """What shapes a network's input and output on this data: the source's spec
+        (`SceneSource.input_spec`) and the number of modes predicted. Checkpoints record it;
+        another data set with the same spec can be evaluated with them."""
+        return {**self.source.input_spec(), "num_modes": self.num_modes}
+
     def cache_keys(self) -> dict[str, str]:
         """{split: cache key} of the splits it serves: what a checkpoint records of its data."""
         return {split: cache_dir(self.cache_root, self.source, split)[1]
@@ -241,11 +257,13 @@ class TrajectoryDataModule(L.LightningDataModule):
                         progress=self.progress, verify=self.verify)
 
     def setup(self, stage: str | None = None) -> None:
-        roles = ("train", "val", "test", "predict") if stage is None else STAGE_SPLITS[stage]
+        roles = ROLES if stage is None else STAGE_SPLITS[stage]
         for role in roles:
             split = self.splits.get(role)
             if split is None or role in self.datasets:
                 continue
+            if stage is None and split not in self.source.splits():
+                continue  # everything the source has; a stage asks for its splits by name
             path, key = cache_dir(self.cache_root, self.source, split)
             problem = check_cache(path, key, verify="size")
             if problem is not None:
@@ -259,6 +277,10 @@ class TrajectoryDataModule(L.LightningDataModule):
 
     def dataset(self, role: str) -> CachedScenes:
         """The opened cache serving `role` (train/val/test/predict), set up on first use."""
+        if self.splits.get(role) is None:
+            raise KeyError(f"this data module does not serve the {role!r} role (it serves "
+                           f"{sorted(r for r, s in self.splits.items() if s is not None)}); set "
+                           f"data.splits.{role}=<split name> or run a task that uses it")
         if role not in self.datasets:
             self.setup({"train": "fit", "val": "validate"}.get(role, role))
         return self.datasets[role]

@@ -41,7 +41,7 @@ def validate_and_test(s: Session, ckpt: str | None, record: RunRecord) -> None:
 
 
 def run(cfg: DictConfig, out: Path, record: RunRecord) -> None:
-    with session(cfg, out, record, stage=None) as s:
+    with session(cfg, out, record, stage=None, roles=("val", "test")) as s:
         require_checkpoint("eval", s)
         record.checkpoint = s.ckpt
         validate_and_test(s, s.ckpt, record)

@@ -19,13 +19,13 @@ SPLIT_ROLES = {"train": "train", "val": "val", "test": "test"}
 def run(cfg: DictConfig, out: Path, record: RunRecord) -> None:
     from mfp import viz  # matplotlib: loaded by the one task that plots, not by every run
 
-    with session(cfg, out, record, stage=None) as s:
+    pcfg = cfg.get("plot") or {}
+    role = SPLIT_ROLES.get(pcfg.get("split", "val"), "val")
+    with session(cfg, out, record, stage=None, roles=(role,)) as s:
         require_checkpoint("plot", s)
         record.checkpoint = s.ckpt
         if s.ckpt is not None:
             load_weights(s.net, s.ckpt)
-        pcfg = cfg.get("plot") or {}
-        role = SPLIT_ROLES.get(pcfg.get("split", "val"), "val")
         ds = s.datamodule.dataset(role)
         idx = viz.choose_examples(ds, int(pcfg.get("num_scenes", 16)),
                                   seed=int(pcfg.get("seed", 0)))

@@ -41,7 +41,7 @@ def gather(trainer, ids: list, traj: np.ndarray, probs: np.ndarray):
 
 
 def run(cfg: DictConfig, out: Path, record: RunRecord) -> None:
-    with session(cfg, out, record, stage=None) as s:
+    with session(cfg, out, record, stage="predict", roles=("predict",)) as s:
         require_checkpoint("predict", s)
         record.checkpoint = s.ckpt
         batches = s.trainer.predict(s.module, datamodule=s.datamodule, **s.fit_kwargs())

@@ -11,7 +11,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import subprocess
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -21,9 +21,10 @@ from omegaconf import DictConfig, OmegaConf
 from torch import nn
 
 from mfp import build
-from mfp.checkpoints import check_checkpoint, resolve_checkpoint
+from mfp.checkpoints import check_checkpoint, load_checkpoint, resolve_checkpoint
 from mfp.data.datamodule import TrajectoryDataModule
 from mfp.lit import TrajectoryLitModule
+from mfp.losses import TrajectoryLoss
 from mfp.record import DataInfo, RunRecord
 
 log = logging.getLogger(__name__)
@@ -79,22 +80,33 @@ def _record_provenance(record: RunRecord, datamodule: TrajectoryDataModule, net:
 
 
 @contextmanager
-def session(cfg: DictConfig, out: Path, record: RunRecord, stage: str | None) -> Iterator[Session]:
-    """Build the run's objects (data set up for `stage`) and close its loggers afterwards."""
+def session(cfg: DictConfig, out: Path, record: RunRecord, stage: str | None,
+            roles: Sequence[str] | None = None) -> Iterator[Session]:
+    """Build the run's objects and close its loggers afterwards. Only the data of `roles`
+    (train / val / test / predict; None: all) is read and cached, set up for `stage`."""
     L.seed_everything(cfg.seed, workers=True)
-    datamodule = build.build_datamodule(cfg)
+    datamodule = build.build_datamodule(cfg, roles=roles)
     if datamodule.corruption is not None:
         record.corruption = OmegaConf.to_container(cfg.eval.corruption, resolve=True)
+    ckpt = resolve_checkpoint(cfg.get("ckpt_path"), out)
+    saved = load_checkpoint(ckpt) if ckpt is not None else {}
+    saved_info = saved.get("mfp") or {}
     datamodule.prepare_data()
     datamodule.setup(stage)
     net = build.build_net(cfg, datamodule)
-    module = build.build_module(cfg, datamodule, net)
+    module = build.build_module(cfg, datamodule, net, loss_scale=saved_info.get("loss_scale"))
+    scale = module.loss_fn.scale if isinstance(module.loss_fn, TrajectoryLoss) else None
     run_info = {"config": OmegaConf.to_yaml(cfg, resolve=True), "git_revision": git_revision(),
-                "cache_keys": datamodule.cache_keys(), "run_name": cfg.run_name}
+                "cache_keys": datamodule.cache_keys(), "run_name": cfg.run_name,
+                "inputs": datamodule.input_spec(),
+                "loss_scale": None if scale is None else [float(v) for v in scale]}
     _record_provenance(record, datamodule, net, run_info)
-    ckpt = resolve_checkpoint(cfg.get("ckpt_path"), out)
-    resume_info = check_checkpoint(ckpt, run_info, module) if ckpt is not None else {}
-    loggers = build.build_loggers(cfg, out, resume_info.get("wandb_id"))
+    resume_info = {}
+    if ckpt is not None:
+        resume_info = check_checkpoint(ckpt, run_info, module, resume=stage == "fit",
+                                       policy=str(cfg.get("ckpt_check") or "error"))
+    resume_step = int(saved.get("global_step", 0)) if ckpt is not None and stage == "fit" else None
+    loggers = build.build_loggers(cfg, out, resume_info.get("wandb_id"), resume_step)
     try:
         trainer = build.build_trainer(cfg, build.build_callbacks(cfg, run_info), loggers)
         yield Session(datamodule=datamodule, module=module, trainer=trainer, ckpt=ckpt)

@@ -24,7 +24,7 @@ log = logging.getLogger(__name__)
 
 def run(cfg: DictConfig, out: Path, record: RunRecord) -> None:
     try:
-        with session(cfg, out, record, stage="fit") as s:
+        with session(cfg, out, record, stage="fit", roles=("train", "val", "test")) as s:
             best = None
             if s.module.trainable:
                 started = time.perf_counter()

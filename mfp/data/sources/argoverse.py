@@ -362,6 +362,7 @@ class ArgoverseSource(SkipReporting, SceneSource):
     """
 
     name = "argoverse"
+    reader_version = READER_VERSION
     timing = Timing(dt=0.1, t_hist=20, t_fut=30)
 
     def __init__(self, root: str | os.PathLike | None = None, splits: dict | None = None,

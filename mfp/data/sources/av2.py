@@ -163,6 +163,7 @@ class Av2Source(SkipReporting, SceneSource):
     """
 
     name = "av2"
+    reader_version = READER_VERSION
     timing = Timing(dt=0.1, t_hist=50, t_fut=60)
 
     def __init__(self, root: str | os.PathLike | None = None, splits: dict | None = None,

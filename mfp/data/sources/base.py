@@ -41,6 +41,10 @@ class SceneSource(ABC):
     radius: float | None = None
     max_neighbors: int | None = None
     heading_min_dist: float = 0.5
+    # the target must be observed at this many history steps (None: the current step alone)
+    min_target_hist: int | None = None
+    # bumped when the reader's scenes change for the same input files
+    reader_version: int = 1
 
     @abstractmethod
     def work_units(self, split: str) -> Sequence[Hashable]:
@@ -62,6 +66,16 @@ class SceneSource(ABC):
         """The split names this source defines (the data module serves only these of its
         `splits`): the keys of `configs`, or train, val and test."""
         return tuple(self.configs) if self.configs is not None else ("train", "val", "test")
+
+    def input_spec(self) -> dict:
+        """What shapes the scenes a network reads, whatever the files: the source kind, its
+        reader's version, the time grid and the rules that cut tracks into scenes. A network
+        trained on one source reads the scenes of another with the same spec."""
+        tm = self.timing
+        return {"source": self.name, "reader_version": self.reader_version, "dt": tm.dt,
+                "t_hist": tm.t_hist, "t_fut": tm.t_fut, "radius": self.radius,
+                "max_neighbors": self.max_neighbors, "min_target_hist": self.min_target_hist,
+                "heading_min_dist": self.heading_min_dist}
 
     def skip_report(self, split: str) -> list[dict]:
         """The inputs a build of `split` left out (`on_error=skip`), one dict with the file and

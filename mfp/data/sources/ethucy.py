@@ -143,6 +143,7 @@ class EthUcySource(SkipReporting, SceneSource):
     """
 
     name = "ethucy"
+    reader_version = READER_VERSION
     timing = Timing(dt=0.4, t_hist=8, t_fut=12)
 
     def __init__(self, root: str | os.PathLike | None = None, fold: str = "eth", min_ped: int = 1,

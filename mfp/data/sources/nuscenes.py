@@ -237,6 +237,7 @@ class NuScenesSource(SkipReporting, SceneSource):
     """
 
     name = "nuscenes"
+    reader_version = READER_VERSION
     timing = Timing(dt=0.5, t_hist=5, t_fut=12)
 
     def __init__(self, root: str | os.PathLike | None = None, version: str = "v1.0-trainval",

@@ -1,0 +1,92 @@
+"""A checkpoint is used on other data as users do: a copy of the data set, a test-only folder, the
+official layout with only `test_obs/`; what the network cannot read is refused naming the key."""
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+from conftest import AV1_SAMPLE_IDS, mfp_run
+
+from mfp.record import RunRecord
+
+
+def _record(out) -> RunRecord:
+    return RunRecord.read(out / "metrics.json")
+
+
+def test_eval_on_a_copied_data_set_uses_the_checkpoint(av1_sample_run):
+    run = av1_sample_run
+    copy = run.tmp / "copied" / "elsewhere"
+    shutil.copytree(run.root, copy)  # another folder, fresh mtimes
+    out = run.tmp / "eval_copy"
+    mfp_run([*run.overrides(root=copy), "task=eval", f"ckpt_path={run.ckpt}",
+             f"hydra.run.dir={out}"], cwd=run.tmp)
+    rec = _record(out)
+    assert rec.status == "ok" and "val/minFDE_6" in rec.val
+    assert not list(out.glob("**/train*")), "eval built no training cache"
+
+
+def test_predict_on_a_test_only_flat_folder(av1_sample_run):
+    """A split file that lists only `test`: predict needs no train or val split."""
+    run = av1_sample_run
+    folder = run.tmp / "test_only"
+    folder.mkdir()
+    for i in AV1_SAMPLE_IDS[:2]:
+        shutil.copy(run.root / f"{i}.csv", folder / f"{i}.csv")
+    split = run.tmp / "test_only.json"
+    split.write_text(json.dumps({"test": list(AV1_SAMPLE_IDS[:2])}))
+    out = run.tmp / "predict_test_only"
+    mfp_run([*run.overrides(root=folder, split_file=split), "task=predict",
+             f"ckpt_path={run.ckpt}", f"hydra.run.dir={out}"], cwd=run.tmp)
+    written = np.load(out / "predictions.npz")
+    assert sorted(written["scene_id"].tolist()) == sorted(AV1_SAMPLE_IDS[:2])
+    assert _record(out).num_predictions == 2
+
+
+def test_predict_on_the_official_layout_with_only_test_obs(av1_sample_run):
+    run = av1_sample_run
+    root = run.tmp / "official"
+    (root / "test_obs" / "data").mkdir(parents=True)
+    for i in AV1_SAMPLE_IDS:
+        # test_obs files carry the 20 observed steps only: the first 2 s of each sequence
+        lines = (run.root / f"{i}.csv").read_text().splitlines()
+        stamps = sorted({float(line.split(",")[0]) for line in lines[1:]})
+        keep = {f"{t}" for t in stamps[:20]}
+        body = [line for line in lines[1:] if f"{float(line.split(',')[0])}" in keep]
+        (root / "test_obs" / "data" / f"{i}.csv").write_text("\n".join([lines[0], *body]) + "\n")
+    overrides = [o for o in run.overrides(root=root) if not o.startswith("data.source.split_file")]
+    out = run.tmp / "predict_official"
+    mfp_run([*overrides, "task=predict", f"ckpt_path={run.ckpt}", f"hydra.run.dir={out}"],
+            cwd=run.tmp)
+    assert sorted(np.load(out / "predictions.npz")["scene_id"].tolist()) == sorted(AV1_SAMPLE_IDS)
+
+
+@pytest.mark.parametrize("override, named", [
+    ("data.source.radius=20.0", "radius: 50.0 in the checkpoint, 20.0 now (set data.source.radius)"),
+    ("model.net.cv_anchor=false", "model.net.cv_anchor: True in the checkpoint, False now"),
+])
+def test_settings_that_change_the_inputs_or_the_model_are_refused(av1_sample_run, override,
+                                                                  named):
+    run = av1_sample_run
+    out = run.tmp / f"refused_{override.split('=')[0]}"
+    proc = mfp_run([*run.overrides(), "task=eval", f"ckpt_path={run.ckpt}", override,
+                    f"hydra.run.dir={out}"], cwd=run.tmp, ok=False)
+    assert proc.returncode != 0
+    text = proc.stdout + proc.stderr
+    assert "CheckpointMismatch" in text or "cannot be used on this run" in text
+    assert named in text, text[-3000:]
+
+
+def test_resuming_on_other_training_data_needs_ckpt_check_warn(av1_sample_run):
+    run = av1_sample_run
+    split = run.tmp / "other_train.json"
+    ids = list(AV1_SAMPLE_IDS)
+    split.write_text(json.dumps({"train": ids[1:4], "val": ids[3:], "test": ids}))
+    base = [*run.overrides(split_file=split), f"ckpt_path={run.ckpt}", "trainer.max_epochs=2"]
+    proc = mfp_run([*base, f"hydra.run.dir={run.tmp / 'resume_other'}"], cwd=run.tmp, ok=False)
+    assert proc.returncode != 0 and "ckpt_check=warn" in proc.stdout + proc.stderr
+    out = run.tmp / "resume_warn"
+    proc = mfp_run([*base, "ckpt_check=warn", f"hydra.run.dir={out}"], cwd=run.tmp)
+    assert "resuming anyway (ckpt_check=warn)" in proc.stdout + proc.stderr
+    assert _record(out).status == "ok" and _record(out).epochs == 2

@@ -1,14 +1,17 @@
-# nuScenes prediction (mfp/data/sources/nuscenes.py): the v1.0 JSON tables and the challenge
-# split maps/prediction/prediction_scenes.json; 2 Hz, 4 past + current, 12 future.
-# `python -m mfp.run data=nuscenes data.root=/data/nuscenes`
-# (mini set: data.source.version=v1.0-mini data.source.splits='{train: mini_train, val: mini_val, test: mini_val}')
+# nuScenes prediction (mfp/data/sources/nuscenes.py): the v1.0 JSON tables and the map
+# expansion's maps/prediction/prediction_scenes.json (scene name -> challenge tokens), split as
+# nuscenes-devkit's get_prediction_challenge_split does; 2 Hz, 4 past + current, 12 future.
+#   python -m mfp.run data=nuscenes data.root=/data/nuscenes
+#   python -m mfp.run data=nuscenes data.root=/data/nuscenes data.source.version=v1.0-mini
 _target_: mfp.data.datamodule.TrajectoryDataModule
 root: null
 source:
   _target_: mfp.data.sources.nuscenes.NuScenesSource
   root: ${..root}
   version: v1.0-trainval
-  splits: {train: train, val: train_val, test: val}   # data-module split -> challenge split
+  # data-module split -> challenge split; null: by version (v1.0-trainval: train / train_val /
+  # val, v1.0-mini: mini_train / mini_val / mini_val)
+  splits: null
   neighbor_categories: [vehicle., human.]             # annotations that count as agents
   radius: null
   max_neighbors: 64

@@ -5,7 +5,6 @@ import json
 import sys
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 from mfp.run import run
@@ -13,7 +12,8 @@ from mfp.run import run
 REPO = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(REPO / "tests" / "data" / "sources"))
 from test_argoverse import synthetic_rows, write_csv  # noqa: E402
-from test_nuscenes import SPLITS, VERSION, make_db  # noqa: E402
+from test_nuscenes import ROOT as NUSCENES_MINI  # noqa: E402
+from test_nuscenes import global_cv_check, helpers  # noqa: E402
 
 SHARED = REPO.parent / "shared" / "data"
 FAST = ["+trainer.fast_dev_run=true", "callbacks=none"]
@@ -52,17 +52,42 @@ def test_av2_trains_on_the_real_scenario(compose_cfg, tmp_path):
     assert metrics(tmp_path / "pred")["submission"].endswith("submission.parquet")
 
 
-def test_nuscenes_trains_on_a_generated_mini_database(compose_cfg, tmp_path):
-    db = make_db(tmp_path / "nuscenes")
-    data = ["data=nuscenes", f"data.root={db}", f"data.source.version={VERSION}",
-            f"data.source.splits={{train: {SPLITS['train']}, val: {SPLITS['val']}}}",
-            "data.splits={train: train, val: val, test: null, predict: val}",
-            "data.preprocess_workers=0"]
-    run(compose_cfg(data + FAST + ["model.net.patch_len=2", "model.net.patch_stride=1"]))
-    assert {"val/minADE_5", "val/minADE_10", "val/MR_10"} <= set(metrics(tmp_path / "run")["val"])
-    run(compose_cfg(data + ["+experiment=baseline_cv", "task=predict"], output=tmp_path / "pred"))
-    sub = json.loads(Path(metrics(tmp_path / "pred")["submission"]).read_text())
-    assert sub and np.asarray(sub[0]["prediction"]).shape == (10, 12, 2)
+# the v1.0-mini database in the official layout: the version alone picks the mini splits
+NUSCENES = ["data=nuscenes", f"data.root={NUSCENES_MINI}", "data.source.version=v1.0-mini"]
+
+
+def test_nuscenes_mini_trains_and_evaluates_with_the_version_alone(compose_cfg, tmp_path):
+    run(compose_cfg(NUSCENES))
+    m = metrics(tmp_path / "run")
+    assert {"val/minADE_5", "val/minADE_10", "val/MR_10"} <= set(m["val"])
+    assert "test/minADE_10" in m["test"]
+    run(compose_cfg(NUSCENES + ["task=eval", f"ckpt_path={m['best_checkpoint']}"],
+                    output=tmp_path / "eval"))
+    e = metrics(tmp_path / "eval")
+    assert e["val"] == m["val"] and e["test"] == m["test"]
+
+
+def test_nuscenes_mini_predict_submits_every_mini_val_token_in_the_global_frame(compose_cfg,
+                                                                                 tmp_path):
+    from mfp.data.sources.nuscenes import NuScenesSource
+    from mfp.data.writers import read_nuscenes_json
+
+    cfg = compose_cfg(NUSCENES + ["task=predict", "model=cv"])
+    run(cfg)
+    sub = read_nuscenes_json(metrics(tmp_path / "run")["submission"])
+    mini_val = NuScenesSource(root=NUSCENES_MINI, version="v1.0-mini",
+                              splits={"val": "mini_val"}).tokens("val")
+    assert sorted(f"{r['instance']}_{r['sample']}" for r in sub) == sorted(mini_val)
+    try:
+        from nuscenes.eval.prediction.splits import get_prediction_challenge_split
+    except ImportError:  # nuscenes-devkit is optional (it pins numpy < 2)
+        pass
+    else:
+        assert mini_val == get_prediction_challenge_split("mini_val", dataroot=str(NUSCENES_MINI))
+    for helper in helpers():  # the raw tables' walk, and the devkit's PredictHelper where it imports
+        for r in sub:
+            assert r["prediction"].shape == (10, 12, 2)
+            global_cv_check(helper, r, dt=0.5, window=cfg.model.net.window)
 
 
 def test_ethucy_trains_on_a_real_fold(compose_cfg, tmp_path):

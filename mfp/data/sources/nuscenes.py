@@ -1,10 +1,32 @@
-"""nuScenes prediction: the v1.0 JSON tables and the challenge split -> one scene per token.
+"""nuScenes prediction: the v1.0 JSON tables and the prediction challenge split -> one scene per token.
 
-Reads `root/<version>/{sample,sample_annotation,instance,category,scene,log}.json` and
-`root/maps/prediction/prediction_scenes.json` (`{split: ["<instance>_<sample>", ...]}` for
-train, train_val, val, mini_train, mini_val) directly with `json`: no nuscenes-devkit (it pins
-numpy < 2). 2 Hz, 4 past + current, 12 future; the target is the token's instance, its
-neighbours the other annotated agents of the token's sample.
+Reads the release as it ships (`data.root`):
+- `root/<version>/{sample,sample_annotation,instance,category,scene,log}.json` (v1.0-trainval
+  or v1.0-mini), directly with `json`: no nuscenes-devkit at run time (it pins numpy < 2);
+- `root/maps/prediction/prediction_scenes.json` from the map expansion, keyed by scene name:
+  `{"scene-0061": ["<instance>_<sample>", ...], ...}`.
+2 Hz, 4 past + current, 12 future; the target is the token's instance, its neighbours the other
+annotated agents of the token's sample.
+
+Splits: the challenge splits are derived exactly as nuscenes-devkit's
+`nuscenes.eval.prediction.splits.get_prediction_challenge_split` does: the scene list of the split
+(`nuscenes.utils.splits.create_splits_scenes()`, shipped here as
+`mfp/data/sources/splits/nuscenes.json`), `train_val` = the first `NUM_IN_TRAIN_VAL` (200) scenes
+of `train`, challenge `train` = the rest, `val`, `mini_train` and `mini_val` as listed; the
+tokens are the scenes' lists in prediction_scenes.json concatenated in scene-list order (a scene
+absent from the file has no tokens). The scene lists were generated once from
+nuscenes-devkit 1.2.0 with
+
+    python -c "import json; from nuscenes.utils.splits import create_splits_scenes; \
+        print(json.dumps(create_splits_scenes()))" > mfp/data/sources/splits/nuscenes.json
+
+and `tests/data/sources/test_nuscenes.py` compares them with the devkit wherever it imports.
+`splits` maps the data module's train/val/test onto challenge split names; left unset it follows
+`version`: v1.0-trainval -> train / train_val / val (the challenge's held-out test set is not in
+prediction_scenes.json; published numbers are on val), v1.0-mini -> mini_train / mini_val /
+mini_val. A scene with tokens in the split whose name the version's scene.json lacks (challenge
+`train` asked of v1.0-mini, say) is an `InputError` naming the scene, or under `on_error=skip`
+one counted skip per scene.
 
 Choices the issue left open and how we resolved them:
 - Time grid: the scene's chain of samples (`prev`/`next`) around the token's sample; an agent
@@ -12,10 +34,6 @@ Choices the issue left open and how we resolved them:
   walks the instance's own annotation chain within 2 s (6 s) plus a 0.15 s buffer; on regular
   2 Hz data both give the same positions in the same order, and a missing annotation here is a
   masked step rather than a shift of the later ones.
-- Splits: the data module's train/val/test are mapped onto the challenge's names by `splits`,
-  by default train -> train, val -> train_val, test -> val (the challenge's held-out test set
-  is not in prediction_scenes.json; published numbers are on val). Use mini_train / mini_val
-  with v1.0-mini.
 - Neighbours: annotations of the current sample whose category starts with one of
   `neighbor_categories` (vehicles and humans by default: cones and barriers are not agents),
   nearest first, within `radius`, at most `max_neighbors`. Types: vehicle.bicycle and
@@ -25,11 +43,14 @@ Choices the issue left open and how we resolved them:
   axis is the target's box yaw at the current sample (as the devkit's agent frame); `motion`
   estimates it from positions like the map-free sources do.
 - Tables are loaded once per worker process and indexed by token (module-level cache keyed by
-  the files' sizes and mtimes); they are never pickled with the source.
+  the files' sizes and mtimes); they are never pickled with the source. The parent process reads
+  only scene.json and prediction_scenes.json (to list the tokens).
 """
 
 from __future__ import annotations
 
+import functools
+import hashlib
 import json
 import math
 import os
@@ -50,9 +71,15 @@ from mfp.data.tracks import scenes_from_tracks
 
 TABLES = ("sample", "sample_annotation", "instance", "category", "scene", "log")
 SPLIT_FILE = Path("maps") / "prediction" / "prediction_scenes.json"
+SCENE_LISTS = Path(__file__).with_name("splits") / "nuscenes.json"
 CHALLENGE_SPLITS = ("train", "train_val", "val", "mini_train", "mini_val")
+NUM_IN_TRAIN_VAL = 200  # nuscenes.eval.prediction.splits: train_val = the first 200 train scenes
+DEFAULT_SPLITS = {  # data.source.version -> data-module split -> challenge split
+    "v1.0-trainval": {"train": "train", "val": "train_val", "test": "val"},
+    "v1.0-mini": {"train": "mini_train", "val": "mini_val", "test": "mini_val"},
+}
 _T = {name: i for i, name in enumerate(AGENT_TYPES)}
-READER_VERSION = 2  # 2: scenes carry heading-change manoeuvre labels (mfp.data.tracks)
+READER_VERSION = 3  # 3: challenge splits from the devkit's scene lists (scene-keyed split file)
 
 
 def agent_type(category: str) -> int:
@@ -71,13 +98,117 @@ def quaternion_yaw(q) -> float:
     return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
 
 
+# ----------------------------------------------------------------------------- challenge splits
+@functools.cache
+def scene_lists() -> dict[str, list[str]]:
+    """The devkit's `create_splits_scenes()`: split -> scene names (train 700, val 150, test 150,
+    mini_train 8, mini_val 2, ...), as shipped in `SCENE_LISTS`."""
+    return json.loads(SCENE_LISTS.read_text())
+
+
+def challenge_scenes(name: str) -> list[str]:
+    """The scenes of prediction challenge split `name`, in the devkit's order."""
+    if name not in CHALLENGE_SPLITS:
+        raise ValueError(f"{name!r} is not a challenge split ({', '.join(CHALLENGE_SPLITS)})")
+    if name == "train_val":
+        return scene_lists()["train"][:NUM_IN_TRAIN_VAL]
+    if name == "train":
+        return scene_lists()["train"][NUM_IN_TRAIN_VAL:]
+    return scene_lists()[name]
+
+
+def challenge_tokens(prediction_scenes: dict[str, list[str]], name: str) -> list[str]:
+    """`get_prediction_challenge_split(name)`: the tokens of the split's scenes, in scene order."""
+    return [t for scene in challenge_scenes(name) for t in prediction_scenes.get(scene, [])]
+
+
+def read_prediction_scenes(path: Path) -> dict[str, list[str]]:
+    """prediction_scenes.json, checked: `{scene name: ["<instance>_<sample>", ...]}`."""
+    fix = ("Use maps/prediction/prediction_scenes.json as the nuScenes map expansion ships it: "
+           '{"scene-0061": ["<instance>_<sample>", ...], ...}')
+    try:
+        table = json.loads(Path(path).read_text())
+    except ValueError as err:
+        raise InputError(path, f"is not valid JSON ({err})", fix) from err
+    if not isinstance(table, dict):
+        raise InputError(path, f"holds a {type(table).__name__}, expected an object keyed by "
+                         "scene name", fix)
+    if table and set(table) <= set(CHALLENGE_SPLITS):
+        raise InputError(path, f"is keyed by challenge split ({', '.join(sorted(table))}), not by "
+                         "scene name; mfp derives the splits from the devkit's scene lists", fix)
+    for scene, tokens in table.items():
+        if not isinstance(tokens, list) or not all(isinstance(t, str) for t in tokens):
+            raise InputError(path, f"maps to {str(tokens)[:60]!r}, expected a list of "
+                             "'<instance>_<sample>' strings", fix, field=scene)
+    return table
+
+
+def scene_names(table_dir: Path) -> set[str]:
+    """The names of the scenes in `table_dir/scene.json` (the version's scenes)."""
+    rows = load_table(table_dir, "scene")
+    check_records(table_dir / "scene.json", rows,
+                  {"name": (lambda v: isinstance(v, str), "a string (the scene name)")})
+    return {r["name"] for r in rows}
+
+
+# ----------------------------------------------------------------------------- tables
+_TOKEN = (lambda v: isinstance(v, str), "a string token")
+_LINK = (lambda v: isinstance(v, str), "a string token ('' for none)")
+SCHEMA = {  # the fields the reader uses, per table: key -> (check, what it must be)
+    "sample": {"token": _TOKEN, "prev": _LINK, "next": _LINK},
+    "category": {"token": _TOKEN, "name": (lambda v: isinstance(v, str), "a string")},
+    "instance": {"token": _TOKEN, "category_token": _TOKEN},
+    "sample_annotation": {
+        "instance_token": _TOKEN, "sample_token": _TOKEN,
+        "translation": (lambda v: _numbers(v, 2), f"a list of at least 2 finite numbers "
+                        f"within ±{MAX_ABS_COORD:g} m"),
+        "rotation": (lambda v: _numbers(v, 4, exact=True, limit=1e3),
+                     "a quaternion [w, x, y, z] of 4 finite numbers")},
+}
+
+
+def check_records(path: Path, rows: list, fields: dict) -> None:
+    """Every record has `fields` with the right types and finite values; otherwise an
+    `InputError` naming the table file, the record and the field."""
+    for i, r in enumerate(rows):
+        if not isinstance(r, dict):
+            raise InputError(path, f"record {i} is a {type(r).__name__}, not an object",
+                             "Re-extract the table")
+        for key, (ok, what) in fields.items():
+            if key not in r:
+                raise InputError(path, f"record {i} lacks the key", "Re-extract the table "
+                                 "(nuScenes v1.0 schema)", field=key)
+            if not ok(r[key]):
+                raise InputError(path, f"record {i} holds {str(r[key])[:60]!r}, expected "
+                                 f"{what}", "Re-extract the table", field=key)
+
+
+def load_table(table_dir: Path, name: str) -> list[dict]:
+    """`table_dir/<name>.json` as a list of records, or an `InputError` saying what is wrong."""
+    path = table_dir / f"{name}.json"
+    try:
+        with open(path) as f:
+            table = json.load(f)
+    except FileNotFoundError as err:
+        raise InputError(path, "is missing", f"data.root must hold <version>/{{{','.join(TABLES)}"
+                         "}.json and maps/prediction/prediction_scenes.json; check data.root "
+                         "and data.source.version") from err
+    except ValueError as err:
+        raise InputError(path, f"is not valid JSON ({err})", "Re-extract the table") from err
+    if not isinstance(table, list):
+        raise InputError(path, f"holds a {type(table).__name__}, expected a list of records",
+                         "Re-extract the table")
+    return table
+
+
 class NuScenesTables:
     """The tables a prediction reader needs, indexed by token."""
 
     def __init__(self, table_dir: Path):
         self.dir = table_dir
-        raw = {name: self._load(name) for name in TABLES}
-        self._check_records(raw)
+        raw = {name: load_table(table_dir, name) for name in TABLES}
+        for table, fields in SCHEMA.items():
+            check_records(table_dir / f"{table}.json", raw[table], fields)
         try:
             self.sample = {r["token"]: r for r in raw["sample"]}
             self.category = {r["token"]: r["name"] for r in raw["category"]}
@@ -92,54 +223,6 @@ class NuScenesTables:
             raise InputError(table_dir, f"a record lacks the key {err} (or refers to a token that "
                              "is not in its table)", "The tables must follow the nuScenes v1.0 "
                              "schema; re-extract the data set", field=str(err)) from err
-
-    # the fields the reader uses, per table: (key, check, what it must be)
-    _TOKEN = (lambda v: isinstance(v, str), "a string token")
-    _LINK = (lambda v: isinstance(v, str), "a string token ('' for none)")
-    _SCHEMA = {
-        "sample": {"token": _TOKEN, "prev": _LINK, "next": _LINK},
-        "category": {"token": _TOKEN, "name": (lambda v: isinstance(v, str), "a string")},
-        "instance": {"token": _TOKEN, "category_token": _TOKEN},
-        "sample_annotation": {
-            "instance_token": _TOKEN, "sample_token": _TOKEN,
-            "translation": (lambda v: _numbers(v, 2), f"a list of at least 2 finite numbers "
-                            f"within ±{MAX_ABS_COORD:g} m"),
-            "rotation": (lambda v: _numbers(v, 4, exact=True, limit=1e3),
-                         "a quaternion [w, x, y, z] of 4 finite numbers")},
-    }
-
-    def _check_records(self, raw: dict[str, list]) -> None:
-        """Every record the reader touches has its fields with the right types and finite
-        values; otherwise an `InputError` naming the table file, the record and the field."""
-        for table, fields in self._SCHEMA.items():
-            path = self.dir / f"{table}.json"
-            for i, r in enumerate(raw[table]):
-                if not isinstance(r, dict):
-                    raise InputError(path, f"record {i} is a {type(r).__name__}, not an object",
-                                     "Re-extract the table")
-                for key, (ok, what) in fields.items():
-                    if key not in r:
-                        raise InputError(path, f"record {i} lacks the key", "Re-extract the table "
-                                         "(nuScenes v1.0 schema)", field=key)
-                    if not ok(r[key]):
-                        raise InputError(path, f"record {i} holds {str(r[key])[:60]!r}, expected "
-                                         f"{what}", "Re-extract the table", field=key)
-
-    def _load(self, name: str) -> list[dict]:
-        path = self.dir / f"{name}.json"
-        try:
-            with open(path) as f:
-                table = json.load(f)
-        except FileNotFoundError as err:
-            raise InputError(path, "is missing", f"data.root must hold <version>/{{{','.join(TABLES)}"
-                             "}.json and maps/prediction/prediction_scenes.json; check data.root "
-                             "and data.source.version") from err
-        except ValueError as err:
-            raise InputError(path, f"is not valid JSON ({err})", "Re-extract the table") from err
-        if not isinstance(table, list):
-            raise InputError(path, f"holds a {type(table).__name__}, expected a list of records",
-                             "Re-extract the table")
-        return table
 
 
 def _numbers(v, n: int, exact: bool = False, limit: float = MAX_ABS_COORD) -> bool:
@@ -228,7 +311,8 @@ class NuScenesSource(SkipReporting, SceneSource):
     Args:
         root: the nuScenes folder (holding `<version>/` and `maps/prediction/`).
         version: the table folder, v1.0-trainval or v1.0-mini.
-        splits: data-module split -> challenge split name in prediction_scenes.json.
+        splits: data-module split -> challenge split (train, train_val, val, mini_train,
+            mini_val); None: `DEFAULT_SPLITS[version]`.
         neighbor_categories: category prefixes that count as agents.
         radius, max_neighbors: neighbour selection at the current sample (None: no limit).
         heading: "annotation" (box yaw) or "motion" (from positions).
@@ -248,7 +332,11 @@ class NuScenesSource(SkipReporting, SceneSource):
             raise ValueError(f"data.source.heading={heading!r}: use 'annotation' or 'motion'")
         self.root = None if root is None else str(root)
         self.version = version
-        self.split_names = dict(splits or {"train": "train", "val": "train_val", "test": "val"})
+        if splits is None and version not in DEFAULT_SPLITS:
+            raise ValueError(f"data.source.version={version!r} has no default challenge splits "
+                             f"(only {', '.join(DEFAULT_SPLITS)} have): set data.source.splits, "
+                             "e.g. '{train: mini_train, val: mini_val, test: mini_val}'")
+        self.split_names = dict(DEFAULT_SPLITS[version] if splits is None else splits)
         for split, name in self.split_names.items():
             if name not in CHALLENGE_SPLITS:
                 raise ValueError(f"data.source.splits.{split}={name!r} is not a challenge split "
@@ -286,19 +374,31 @@ class NuScenesSource(SkipReporting, SceneSource):
         return tables, split_file
 
     def tokens(self, split: str) -> list[str]:
+        """The challenge tokens of `split`, as `get_prediction_challenge_split` lists them, less
+        those of scenes this version lacks (an error, or counted skips under on_error=skip)."""
         if split not in self.split_names:
             raise KeyError(f"nuScenes split {split!r} is not configured; data.source.splits has "
                            f"{sorted(self.split_names)}")
-        _, split_file = self._paths()
-        try:
-            table = json.loads(split_file.read_text())
-        except ValueError as err:
-            raise InputError(split_file, f"is not valid JSON ({err})", "Re-download it") from err
+        tables, split_file = self._paths()
         name = self.split_names[split]
-        if name not in table:
-            raise InputError(split_file, f"has no split {name!r} (it has {sorted(table)})",
-                             f"Set data.source.splits.{split} to one of those", field=name)
-        return [str(t) for t in table[name]]
+        listed = read_prediction_scenes(split_file)
+        known = scene_names(tables)
+        scenes = challenge_scenes(name)
+        missing = [s for s in scenes if listed.get(s) and s not in known]
+        rec = self._recorder(split)
+        for scene in missing:
+            def lacks(scene=scene):
+                raise InputError(
+                    tables / "scene.json", f"lacks scene {scene!r}, whose {len(listed[scene])} "
+                    f"tokens challenge split {name!r} takes from {split_file} ({len(missing)} of "
+                    f"the split's {len(scenes)} scenes are missing)",
+                    f"Set data.source.version to the release holding them (v1.0-mini holds only "
+                    f"the mini_train / mini_val scenes), map data.source.splits.{split} to another "
+                    "challenge split, or set data.source.on_error=skip to leave them out (listed "
+                    "in the skip report)")
+            rec.run(f"{split_file} ({name}) scene {scene}", lacks)
+        rec.flush(f"scenes of {name}")
+        return [t for s in scenes if s not in missing for t in listed.get(s, [])]
 
     def work_units(self, split: str) -> list[tuple[str, ...]]:
         self._start_report(split)
@@ -322,9 +422,17 @@ class NuScenesSource(SkipReporting, SceneSource):
         return {
             "source": self.name, "reader_version": READER_VERSION, "split": split,
             "challenge_split": self.split_names.get(split), "version": self.version,
+            "challenge_scenes": _scene_list_key(self.split_names.get(split)),
             "neighbor_categories": list(self.neighbor_categories), "radius": self.radius,
             "max_neighbors": self.max_neighbors, "heading": self.heading,
             "tokens_per_unit": self.tokens_per_unit, "on_error": self.on_error,
             "timing": [self.timing.dt, self.timing.t_hist, self.timing.t_fut],
             "files": file_list_fingerprint([tables / f"{n}.json" for n in TABLES] + [split_file]),
         }
+
+
+def _scene_list_key(name: str | None) -> str | None:
+    """A short hash of the challenge split's scene list (a new devkit list rebuilds the cache)."""
+    if name is None:
+        return None
+    return hashlib.sha1("\n".join(challenge_scenes(name)).encode()).hexdigest()[:16]

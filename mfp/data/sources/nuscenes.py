@@ -107,14 +107,14 @@ def scene_lists() -> dict[str, list[str]]:
 
 
 def challenge_scenes(name: str) -> list[str]:
-    """The scenes of prediction challenge split `name`, in the devkit's order."""
+    """The scenes of prediction challenge split `name`, in the devkit's order (a new list)."""
     if name not in CHALLENGE_SPLITS:
         raise ValueError(f"{name!r} is not a challenge split ({', '.join(CHALLENGE_SPLITS)})")
     if name == "train_val":
         return scene_lists()["train"][:NUM_IN_TRAIN_VAL]
     if name == "train":
         return scene_lists()["train"][NUM_IN_TRAIN_VAL:]
-    return scene_lists()[name]
+    return list(scene_lists()[name])
 
 
 def challenge_tokens(prediction_scenes: dict[str, list[str]], name: str) -> list[str]:
@@ -146,17 +146,17 @@ def read_prediction_scenes(path: Path) -> dict[str, list[str]]:
 def scene_names(table_dir: Path) -> set[str]:
     """The names of the scenes in `table_dir/scene.json` (the version's scenes)."""
     rows = load_table(table_dir, "scene")
-    check_records(table_dir / "scene.json", rows,
-                  {"name": (lambda v: isinstance(v, str), "a string (the scene name)")})
+    check_records(table_dir / "scene.json", rows, {"name": _STRING})
     return {r["name"] for r in rows}
 
 
 # ----------------------------------------------------------------------------- tables
 _TOKEN = (lambda v: isinstance(v, str), "a string token")
 _LINK = (lambda v: isinstance(v, str), "a string token ('' for none)")
+_STRING = (lambda v: isinstance(v, str), "a string")
 SCHEMA = {  # the fields the reader uses, per table: key -> (check, what it must be)
     "sample": {"token": _TOKEN, "prev": _LINK, "next": _LINK},
-    "category": {"token": _TOKEN, "name": (lambda v: isinstance(v, str), "a string")},
+    "category": {"token": _TOKEN, "name": _STRING},
     "instance": {"token": _TOKEN, "category_token": _TOKEN},
     "sample_annotation": {
         "instance_token": _TOKEN, "sample_token": _TOKEN,
@@ -392,7 +392,7 @@ class NuScenesSource(SkipReporting, SceneSource):
                     tables / "scene.json", f"lacks scene {scene!r}, whose {len(listed[scene])} "
                     f"tokens challenge split {name!r} takes from {split_file} ({len(missing)} of "
                     f"the split's {len(scenes)} scenes are missing)",
-                    f"Set data.source.version to the release holding them (v1.0-mini holds only "
+                    "Set data.source.version to the release holding them (v1.0-mini holds only "
                     f"the mini_train / mini_val scenes), map data.source.splits.{split} to another "
                     "challenge split, or set data.source.on_error=skip to leave them out (listed "
                     "in the skip report)")

@@ -346,6 +346,8 @@ class NuScenesSource(SkipReporting, SceneSource):
         self.radius = None if radius is None else float(radius)
         self.max_neighbors = None if max_neighbors is None else int(max_neighbors)
         self.heading = heading
+        # the frame's heading: the box yaw (never from motion), or estimated like the others
+        self.heading_min_dist = math.inf if heading == "annotation" else 0.5
         self.tokens_per_unit = int(tokens_per_unit)
         self.on_error = check_on_error(on_error)
         self.skip_report_dir = skip_report_dir

@@ -152,6 +152,10 @@ class Predictor:
         nb = select_neighbours(xy[:, -1], ok[:, -1], target, r.radius, r.max_neighbors)
         order = np.concatenate([[target], nb]).astype(np.int64)
         min_dist, fallback = r.heading_min_dist, 0.0
+        if heading is None and math.isinf(min_dist):
+            raise PredictorInputError(
+                f"scene {scene_id!r}: the network's training data takes the target's heading from "
+                "annotations (the box yaw), not from its motion: pass heading=<yaw in radians>")
         if heading is not None:
             if not math.isfinite(float(heading)):
                 raise PredictorInputError(f"scene {scene_id!r}: heading={heading} is not finite")

@@ -140,6 +140,20 @@ def test_unobserved_steps_may_hold_nan_and_longer_tracks_use_the_last_steps():
     np.testing.assert_array_equal(predictor.predict(longer).traj, ref.traj)
 
 
+def test_annotation_headings_must_be_given():
+    from mfp.model import MFPNet
+
+    net = MFPNet(hidden=16, heads=2, temporal_layers=1, social_layers=1, mode_layers=1,
+                 t_h=5, t_f=12, num_modes=5)
+    predictor = Predictor(net, InputRules(t_hist=5, t_fut=12, dt=0.5, heading_min_dist=np.inf))
+    xy = _straight(t=5)
+    with pytest.raises(PredictorInputError, match="pass heading="):
+        predictor.predict(xy)
+    turned = predictor.predict(xy, heading=np.pi / 2)
+    ahead = predictor.predict(xy, heading=0.0)
+    assert not np.allclose(turned.traj, ahead.traj), "the given heading sets the frame"
+
+
 def test_a_checkpoint_without_a_run_config_is_refused_with_the_fix(tmp_path):
     import torch
 

@@ -73,7 +73,9 @@ class RunRecord:
     num_predictions: int | None = None
     predictions: str | None = None              # predictions.npz
     submission: str | None = None               # the data set's submission file, where one exists
-    missing_predictions: dict | None = None     # {"count": N, "ids": [...]} of the split's scenes
+    # what the submission lacks: {"count": N, "ids": [scenes not predicted],
+    # "skipped_inputs": [{"file", "reason"} of inputs left out while reading]}
+    missing_predictions: dict | None = None
     # plot / train
     plots: list[str] = field(default_factory=list)
     learning_curves: str | None = None

@@ -90,3 +90,28 @@ def test_resuming_on_other_training_data_needs_ckpt_check_warn(av1_sample_run):
     proc = mfp_run([*base, "ckpt_check=warn", f"hydra.run.dir={out}"], cwd=run.tmp)
     assert "resuming anyway (ckpt_check=warn)" in proc.stdout + proc.stderr
     assert _record(out).status == "ok" and _record(out).epochs == 2
+
+
+def test_a_submission_lists_what_it_lacks(av1_sample_run):
+    """One malformed CSV among 21, skipped under on_error=skip: the submission holds the other 20
+    and metrics.json names the skipped file with its reason."""
+    from mfp.data.writers import read_argoverse_h5
+
+    run = av1_sample_run
+    folder = run.tmp / "with_broken"
+    folder.mkdir()
+    ids = [str(10001 + i) for i in range(20)]
+    for n, i in enumerate(ids):
+        shutil.copy(run.root / f"{AV1_SAMPLE_IDS[n % 5]}.csv", folder / f"{i}.csv")
+    (folder / "10099.csv").write_text("TIMESTAMP,TRACK_ID,OBJECT_TYPE,X,Y,CITY_NAME\n1,a,AGENT,x,2,PIT\n")
+    split = run.tmp / "with_broken.json"
+    split.write_text(json.dumps({"test": [*ids, "10099"]}))
+    out = run.tmp / "predict_broken"
+    mfp_run([*run.overrides(root=folder, split_file=split), "task=predict", "data.source.on_error=skip",
+             f"ckpt_path={run.ckpt}", f"hydra.run.dir={out}"], cwd=run.tmp)
+    rec = _record(out)
+    assert rec.num_predictions == 20
+    missing = rec.missing_predictions
+    assert missing["count"] == 1 and missing["ids"] == []
+    assert [r["file"].endswith("10099.csv") for r in missing["skipped_inputs"]] == [True]
+    assert sorted(read_argoverse_h5(rec.submission)) == [int(i) for i in ids]

@@ -376,6 +376,10 @@ class CachedScenes(torch.utils.data.Dataset):
     def counts(self) -> np.ndarray:
         return np.diff(self.offsets)
 
+    def scene_ids(self) -> list[str]:
+        """The dataset identifiers of every scene, in cache order."""
+        return [s.decode() for s in self.arrays["scene_id"]]
+
     def future_std(self, floor: float = 1e-3) -> tuple[float, float] | None:
         """Per-axis std (x, y) of the targets' valid future positions, at least `floor`; None
         for a split without futures. The patch loss's `scale: auto` (mfp/losses.py)."""

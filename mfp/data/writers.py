@@ -56,6 +56,35 @@ def _as_arrays(scene_ids: Sequence[str], traj, probs, t_fut: int, fmt: str):
     return ids, traj, probs
 
 
+def write_predictions_npz(path: str | os.PathLike, scene_ids: Sequence[str], traj,
+                          probs) -> Path:
+    """`predictions.npz` (scene_id [N], traj [N, K, T_f, 2] global, probs [N, K]), atomically."""
+    def write(tmp: Path) -> None:
+        with open(tmp, "wb") as f:  # a file object: np.savez would append .npz to a name
+            np.savez(f, scene_id=np.array(list(scene_ids)), traj=traj, probs=probs)
+
+    return _atomic(path, write)
+
+
+def completeness(expected: Sequence[str], written: Sequence[str],
+                 skipped: Sequence[dict] = ()) -> dict:
+    """What a submission lacks against its split: `{"count", "ids", "skipped_inputs"}`.
+
+    `expected` are the scene ids of the split's cache, `written` the ids in the file and
+    `skipped` the inputs the build left out (`SceneSource.skip_report`: file and reason), which
+    never became scenes; `count` is missing scenes plus skipped inputs. An id written twice is an
+    error: a submission must not hold two answers for one scene.
+    """
+    seen: set[str] = set()
+    twice = sorted({i for i in written if i in seen or seen.add(i)})
+    if twice:
+        raise ValueError(f"{len(twice)} scene ids are written twice (first {twice[:5]}): the "
+                         "predictions were gathered with duplicates")
+    missing = [i for i in expected if i not in seen]
+    skipped = [dict(r) for r in skipped]
+    return {"count": len(missing) + len(skipped), "ids": missing, "skipped_inputs": skipped}
+
+
 def _atomic(path: str | os.PathLike, write) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -1,11 +1,15 @@
 """`task=predict`: predictions of the predict split in the data set's global frame.
 
 Writes `predictions.npz` (scene_id, traj [N, K, T_f, 2], probs [N, K]) and, where the data set
-has a submission format (mfp.data.writers), its submission file.
+has a submission format (mfp.data.writers), its submission file, both atomically. What they lack
+against the split is said, never left to be found by the benchmark's server: the split's scenes
+that were not predicted and the inputs skipped while reading (`on_error=skip`) go to the log
+and to metrics.json's `missing_predictions` (count, ids, skipped files with their reasons).
 """
 
 from __future__ import annotations
 
+import logging
 from pathlib import Path
 
 import numpy as np
@@ -15,6 +19,8 @@ from omegaconf import DictConfig
 from mfp.data import writers
 from mfp.record import RunRecord
 from mfp.tasks.session import require_checkpoint, session
+
+log = logging.getLogger(__name__)
 
 SUBMISSION_FILES = {  # source name -> (writer in mfp.data.writers, file name)
     "argoverse": (writers.write_argoverse_h5, "submission.h5"),
@@ -52,10 +58,22 @@ def run(cfg: DictConfig, out: Path, record: RunRecord) -> None:
         record.num_predictions = len(ids)
         if not s.trainer.is_global_zero:
             return
-        path = out / "predictions.npz"
-        np.savez(path, scene_id=np.array(ids), traj=traj, probs=probs)
-        record.predictions = str(path)
+        record.predictions = str(writers.write_predictions_npz(out / "predictions.npz", ids,
+                                                               traj, probs))
         name = s.datamodule.source.name
         if name in SUBMISSION_FILES:
             write, filename = SUBMISSION_FILES[name]
             record.submission = str(write(out / filename, ids, traj, probs))
+        dm = s.datamodule
+        split = dm.splits["predict"]
+        report = writers.completeness(dm.dataset("predict").scene_ids(), ids,
+                                      dm.source.skip_report(split))
+        record.missing_predictions = report
+        if report["count"]:
+            shown = report["ids"][:5] + [r["file"] for r in report["skipped_inputs"][:5]]
+            log.warning("the predictions of split %r lack %d of its sequences (%d scenes not "
+                        "predicted, %d inputs skipped while reading; first %s): listed under "
+                        "missing_predictions in %s", split, report["count"], len(report["ids"]),
+                        len(report["skipped_inputs"]), shown, out / "metrics.json")
+        else:
+            log.info("predictions complete: all %d scenes of split %r", len(ids), split)

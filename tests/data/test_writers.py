@@ -107,3 +107,32 @@ def test_bad_predictions_are_rejected_before_writing(tmp_path, bad, match):
     with pytest.raises(ValueError, match=match):
         writers.write_nuscenes_json(tmp_path / "out.json", ids, traj, probs)
     assert not (tmp_path / "out.json").exists()
+
+
+def test_completeness_names_missing_scenes_skipped_inputs_and_refuses_duplicates():
+    from mfp.data.writers import completeness
+
+    skipped = [{"file": "/d/9.csv", "reason": "line 2: X is not a number"}]
+    report = completeness(["1", "2", "3", "4"], ["3", "1"], skipped)
+    assert report == {"count": 3, "ids": ["2", "4"], "skipped_inputs": skipped}
+    assert completeness(["1"], ["1"])["count"] == 0
+    with pytest.raises(ValueError, match="written twice"):
+        completeness(["1", "2"], ["1", "2", "1"])
+
+
+def test_predictions_npz_is_written_atomically(tmp_path, monkeypatch):
+    from mfp.data import writers
+
+    path = tmp_path / "predictions.npz"
+    traj, probs = np.zeros((2, 6, 30, 2)), np.full((2, 6), 1 / 6)
+    writers.write_predictions_npz(path, ["a", "b"], traj, probs)
+    before = path.read_bytes()
+
+    def dies(*args, **kwargs):
+        raise OSError("disk full")
+
+    monkeypatch.setattr(np, "savez", dies)
+    with pytest.raises(OSError, match="disk full"):
+        writers.write_predictions_npz(path, ["c"], traj[:1], probs[:1])
+    assert path.read_bytes() == before and list(tmp_path.iterdir()) == [path]
+    assert np.load(path)["scene_id"].tolist() == ["a", "b"]

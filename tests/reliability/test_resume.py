@@ -65,6 +65,26 @@ def test_killed_mid_epoch_resumes_bit_identically(compose_cfg, tmp_path, cache_d
                      lambda o: (o / "checkpoints" / "last.ckpt").exists(), 0.6, fault_rng)
     run(compose_cfg(extra + ["ckpt_path=last"], output=out))
     assert_same_run(out, reference)
+    # the learning curves survive the kill: every row the uninterrupted run logged, each once.
+    # Lightning's epoch means of training losses restart at a mid-epoch resume (they average the
+    # steps after it), so those are compared for presence only.
+    resumed, uninterrupted = csv_rows(out), csv_rows(reference)
+    assert [r for r in resumed if "_epoch" not in r[1]] == \
+        [r for r in uninterrupted if "_epoch" not in r[1]]
+    assert [r[:2] for r in resumed if "_epoch" in r[1]] == \
+        [r[:2] for r in uninterrupted if "_epoch" in r[1]]
+
+
+def csv_rows(d: Path) -> list[tuple]:
+    """csv/metrics.csv as sorted (step, metric, value) rows, values to 6 significant digits."""
+    import csv
+
+    with open(d / "csv" / "metrics.csv", newline="") as f:
+        rows = [(int(float(r["step"])), k, f"{float(v):.6g}") for r in csv.DictReader(f)
+                for k, v in r.items() if v not in ("", None) and k not in ("step", "epoch")
+                and not k.endswith("_time_s")]  # every row repeats its epoch
+    assert len(rows) == len(set(rows)), "a (step, metric) appears twice"
+    return sorted(rows)
 
 
 def test_same_seed_same_metrics(compose_cfg, tmp_path):

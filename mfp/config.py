@@ -59,6 +59,17 @@ class Filter(_PlainEnum):
     none = "none"
 
 
+class CheckpointCheck(str, Enum):
+    """What resuming (`task=train ckpt_path=...`) does when the checkpoint's train or val data
+    differs from this run's: refuse (`error`) or resume anyway with a warning (`warn`)."""
+
+    def __str__(self) -> str:
+        return self.value
+
+    error = "error"
+    warn = "warn"
+
+
 @dataclass
 class MFPNetSchema:
     """Fields of `mfp.model.network.MFPNet` set from config (T_h, T_f, K come from the data)."""
@@ -106,6 +117,7 @@ class ConfigSchema:
     run_name: str = MISSING
     seed: int = MISSING
     ckpt_path: Any = MISSING
+    ckpt_check: CheckpointCheck = MISSING
     optimized_metric: Any = MISSING
     tags: list[str] = MISSING
     print_config: bool = MISSING

@@ -59,12 +59,9 @@ class Filter(_PlainEnum):
     none = "none"
 
 
-class CheckpointCheck(str, Enum):
+class CheckpointCheck(_PlainEnum):
     """What resuming (`task=train ckpt_path=...`) does when the checkpoint's train or val data
     differs from this run's: refuse (`error`) or resume anyway with a warning (`warn`)."""
-
-    def __str__(self) -> str:
-        return self.value
 
     error = "error"
     warn = "warn"

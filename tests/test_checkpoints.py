@@ -63,13 +63,17 @@ def test_a_damaged_file_is_refused_naming_it(tmp_path):
         load_weights(MFPNet(**SMALL), path)
 
 
-def test_a_checkpoint_of_other_data_is_refused_naming_both_keys(tmp_path):
+def test_resuming_on_other_data_is_refused_naming_both_keys(tmp_path):
     path = lightning_checkpoint(MFPNet(**SMALL), tmp_path / "a.ckpt",
                                 mfp={"cache_keys": {"train": "a" * 64}})
-    with pytest.raises(CheckpointMismatchError, match="different 'train' cache") as err:
-        check_checkpoint(str(path), {"cache_keys": {"train": "b" * 64}})
-    assert "a" * 16 in str(err.value) and "b" * 16 in str(err.value)
-    assert check_checkpoint(str(path), {"cache_keys": {"train": "a" * 64}})["cache_keys"]
+    other = {"cache_keys": {"train": "b" * 64}}
+    with pytest.raises(CheckpointMismatchError, match="different train data") as err:
+        check_checkpoint(str(path), other, resume=True)
+    assert "a" * 12 in str(err.value) and "b" * 12 in str(err.value)
+    assert "ckpt_check=warn" in str(err.value)  # the fix, when resuming on it is meant
+    # evaluating on other data is what a checkpoint is for; resuming with warn goes on
+    assert check_checkpoint(str(path), other)["cache_keys"] == {"train": "a" * 64}
+    assert check_checkpoint(str(path), other, resume=True, policy="warn")
 
 
 def test_ckpt_path_last_and_missing_paths(tmp_path):

@@ -32,7 +32,9 @@ def test_fast_dev_run_full_model(compose_cfg, tmp_path):
 def test_fast_dev_run_every_table_row(compose_cfg, tmp_path, row):
     cfg = compose_cfg([f"+experiment={row}", "+trainer.fast_dev_run=true", "callbacks=none"])
     run(cfg)
-    assert metrics(tmp_path / "run")["run_name"] == row
+    m = metrics(tmp_path / "run")
+    assert m["run_name"] == row and m["status"] == "ok"
+    assert torch.isfinite(torch.tensor(m["val"]["val/minFDE_6"]))
 
 
 def test_constant_velocity_is_evaluated_not_trained(compose_cfg, tmp_path):
@@ -186,3 +188,7 @@ def test_bench_task_records_the_timed_checkpoint_for_table3(compose_cfg, tmp_pat
     report = json.loads((tmp_path / "bench" / "bench.json").read_text())
     assert report["checkpoint"] == str(ckpt) and report["experiment"] == "mfp"
     assert set(report["batches"]) == {"1", "2"}
+    record = metrics(tmp_path / "bench")  # every task writes its run record
+    assert record["task"] == "bench" and record["status"] == "ok"
+    assert record["report"] == str(tmp_path / "bench" / "bench.json")
+    assert record["checkpoint"] == str(ckpt)

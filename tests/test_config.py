@@ -7,6 +7,7 @@ from pathlib import Path
 
 import pytest
 import torch
+import yaml
 from hydra.errors import ConfigCompositionException
 from omegaconf import OmegaConf
 from omegaconf.errors import ConfigKeyError, ValidationError
@@ -34,8 +35,10 @@ def test_every_experiment_composes(name):
 
 @pytest.mark.parametrize("group,option", [(g, o) for g, opts in GROUPS.items() for o in opts])
 def test_every_group_option_composes_into_a_valid_config(group, option):
-    cfg = compose_config([f"{group}={option}"])  # validates: the shipped values are in range
-    if group in MODEL_GROUPS:  # and a model option predicts K modes over T_f for the data
+    model = group in MODEL_GROUPS
+    small = ["data.source.num_scenes.val=2"] if model else []  # two synthetic scenes to predict
+    cfg = compose_config([f"{group}={option}", *small])  # validates: shipped values in range
+    if model:  # and a model option predicts K modes over T_f for the data
         datamodule = build_datamodule(cfg)
         net = build_net(cfg, datamodule).eval()
         with torch.no_grad():
@@ -81,6 +84,18 @@ def test_bad_value_fails_naming_the_key():
         compose_config(["task=fly"])
 
 
+@pytest.fixture(scope="module")
+def default_cfg():
+    return compose_config([])
+
+
+def with_value(cfg, override: str):
+    key, value = override.split("=", 1)
+    cfg = cfg.copy()
+    OmegaConf.update(cfg, key, yaml.safe_load(value), force_add=True)
+    return cfg
+
+
 @pytest.mark.parametrize("override", [
     "trainer.max_epochs=-1", "trainer.max_epochs=0", "data.batch_size=0",
     "data.eval_batch_size=-4", "data.num_workers=-1", "seed=-1", "seed=4294967296",
@@ -89,9 +104,9 @@ def test_bad_value_fails_naming_the_key():
     "model.net.in_features=1", "eval.corruption.outlier_rate=1.5",
     "eval.corruption.noise_std=-1", "plot.num_scenes=0", "trainer.gradient_clip_val=-1",
 ])
-def test_an_out_of_range_value_fails_at_compose_naming_it(override):
+def test_an_out_of_range_value_is_refused_naming_it(default_cfg, override):
     with pytest.raises(ConfigError, match=override.replace(".", r"\.")):
-        compose_config([override])
+        validate(with_value(default_cfg, override))
 
 
 @pytest.mark.parametrize("override", [
@@ -99,21 +114,27 @@ def test_an_out_of_range_value_fails_at_compose_naming_it(override):
     "trainer.gradient_clip_val=null", "data.eval_batch_size=null", "model.net.social_layers=0",
     "eval.corruption.outlier_rate=1.0", "trainer.max_epochs=1",
 ])
-def test_values_at_the_edge_of_their_range_are_accepted(override):
-    compose_config([override])
+def test_values_at_the_edge_of_their_range_are_accepted(default_cfg, override):
+    validate(with_value(default_cfg, override))
 
 
-def test_relations_between_keys_are_checked():
+def test_compose_config_refuses_an_out_of_range_override():
+    with pytest.raises(ConfigError, match=r"data\.batch_size=0"):
+        compose_config(["data.batch_size=0"])
+
+
+def test_relations_between_keys_are_checked(default_cfg):
     with pytest.raises(ConfigError, match="data.num_modes=3 is smaller than the largest"):
-        compose_config(["data.num_modes=3"])
+        validate(with_value(default_cfg, "data.num_modes=3"))
     with pytest.raises(ConfigError, match="divisible by model.net.heads=4"):
-        compose_config(["model.net.hidden=30"])
+        validate(with_value(default_cfg, "model.net.hidden=30"))
     with pytest.raises(ConfigError, match="min_epochs=3 exceeds trainer.max_epochs=2"):
-        compose_config(["trainer.min_epochs=3", "trainer.max_epochs=2"])
+        validate(with_value(with_value(default_cfg, "trainer.min_epochs=3"),
+                            "trainer.max_epochs=2"))
 
 
-def test_every_bad_value_is_listed_at_once():
-    cfg = compose_config([])
+def test_every_bad_value_is_listed_at_once(default_cfg):
+    cfg = default_cfg.copy()
     cfg.data.batch_size, cfg.trainer.max_epochs = 0, -1
     with pytest.raises(ConfigError) as err:
         validate(cfg)

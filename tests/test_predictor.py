@@ -4,7 +4,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import mfp_run
+from sample_run import mfp_run
 
 from mfp import Prediction, Predictor
 from mfp.data.sources.argoverse import read_sequence

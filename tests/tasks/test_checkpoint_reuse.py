@@ -6,7 +6,7 @@ import shutil
 
 import numpy as np
 import pytest
-from conftest import AV1_SAMPLE_IDS, mfp_run
+from sample_run import AV1_SAMPLE_IDS, mfp_run
 
 from mfp.record import RunRecord
 
@@ -115,3 +115,16 @@ def test_a_submission_lists_what_it_lacks(av1_sample_run):
     assert missing["count"] == 1 and missing["ids"] == []
     assert [r["file"].endswith("10099.csv") for r in missing["skipped_inputs"]] == [True]
     assert sorted(read_argoverse_h5(rec.submission)) == [int(i) for i in ids]
+
+
+def test_resuming_on_a_copied_data_set_reuses_its_caches(av1_sample_run):
+    """The same files elsewhere (another folder, fresh mtimes) are the same data: the run resumes
+    and no cache is rebuilt."""
+    run = av1_sample_run
+    copy = run.tmp / "moved" / "csvs"
+    shutil.copytree(run.root, copy)
+    out = run.tmp / "resume_copy"
+    proc = mfp_run([*run.overrides(root=copy), f"ckpt_path={run.ckpt}", "trainer.max_epochs=2",
+                    f"hydra.run.dir={out}"], cwd=run.tmp)
+    assert "built cache" not in proc.stdout + proc.stderr
+    assert _record(out).status == "ok" and _record(out).epochs == 2

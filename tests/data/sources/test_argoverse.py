@@ -15,6 +15,7 @@ from mfp.data.batch import AGENT_TYPES
 from mfp.data.cache import CacheError, build_cache
 from mfp.data.frames import to_global_frame
 from mfp.data.sources import argoverse as av1
+from mfp.data.sources import av1_csv
 from mfp.data.sources._inputs import InputError
 from mfp.data.sources.argoverse import ArgoverseSource, read_sequence
 
@@ -232,7 +233,7 @@ def took_fast_path(path) -> bool:
     data = Path(path).read_bytes().replace(b"\r", b"")
     header, _, body = data.partition(b"\n")
     names = [h.strip() for h in header.decode().split(",")]
-    return av1._arrow_parse(str(path), body, names) is not None
+    return av1_csv._arrow_parse(str(path), body, names) is not None
 
 
 def parse_outcome(path, fast):

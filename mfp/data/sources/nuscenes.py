@@ -8,25 +8,13 @@ Reads the release as it ships (`data.root`):
 2 Hz, 4 past + current, 12 future; the target is the token's instance, its neighbours the other
 annotated agents of the token's sample.
 
-Splits: the challenge splits are derived exactly as nuscenes-devkit's
-`nuscenes.eval.prediction.splits.get_prediction_challenge_split` does: the scene list of the split
-(`nuscenes.utils.splits.create_splits_scenes()`, shipped here as
-`mfp/data/sources/splits/nuscenes.json`), `train_val` = the first `NUM_IN_TRAIN_VAL` (200) scenes
-of `train`, challenge `train` = the rest, `val`, `mini_train` and `mini_val` as listed; the
-tokens are the scenes' lists in prediction_scenes.json concatenated in scene-list order (a scene
-absent from the file has no tokens). The scene lists were generated once from
-nuscenes-devkit 1.2.0 with
-
-    python -c "import json; from nuscenes.utils.splits import create_splits_scenes; \
-        print(json.dumps(create_splits_scenes()))" > mfp/data/sources/splits/nuscenes.json
-
-and `tests/data/sources/test_nuscenes.py` compares them with the devkit wherever it imports.
-`splits` maps the data module's train/val/test onto challenge split names; left unset it follows
-`version`: v1.0-trainval -> train / train_val / val (the challenge's held-out test set is not in
-prediction_scenes.json; published numbers are on val), v1.0-mini -> mini_train / mini_val /
-mini_val. A scene with tokens in the split whose name the version's scene.json lacks (challenge
-`train` asked of v1.0-mini, say) is an `InputError` naming the scene, or under `on_error=skip`
-one counted skip per scene.
+Splits: `mfp.data.sources.nuscenes_splits` derives the challenge splits exactly as the devkit's
+`get_prediction_challenge_split` does. `splits` maps the data module's train/val/test onto
+challenge split names; left unset it follows `version`: v1.0-trainval -> train / train_val / val
+(the challenge's held-out test set is not in prediction_scenes.json; published numbers are on
+val), v1.0-mini -> mini_train / mini_val / mini_val. A scene with tokens in the split whose name
+the version's scene.json lacks (challenge `train` asked of v1.0-mini, say) is an `InputError`
+naming the scene, or under `on_error=skip` one counted skip per scene.
 
 Choices the format leaves open and how we resolved them:
 - Time grid: the scene's chain of samples (`prev`/`next`) around the token's sample; an agent
@@ -49,9 +37,6 @@ Choices the format leaves open and how we resolved them:
 
 from __future__ import annotations
 
-import functools
-import hashlib
-import json
 import math
 import os
 from pathlib import Path
@@ -60,7 +45,6 @@ import numpy as np
 
 from mfp.data.batch import AGENT_TYPES, Scene
 from mfp.data.sources._inputs import (
-    MAX_ABS_COORD,
     InputError,
     SkipReporting,
     check_on_error,
@@ -68,17 +52,17 @@ from mfp.data.sources._inputs import (
     chunks,
 )
 from mfp.data.sources.base import SceneSource, Timing, file_list_fingerprint
+from mfp.data.sources.nuscenes_splits import (
+    CHALLENGE_SPLITS,
+    DEFAULT_SPLITS,
+    SPLIT_FILE,
+    challenge_scenes,
+    read_prediction_scenes,
+    scene_list_key,
+)
+from mfp.data.sources.nuscenes_tables import TABLES, NuScenesTables, load_tables, scene_names
 from mfp.data.tracks import scenes_from_tracks
 
-TABLES = ("sample", "sample_annotation", "instance", "category", "scene", "log")
-SPLIT_FILE = Path("maps") / "prediction" / "prediction_scenes.json"
-SCENE_LISTS = Path(__file__).with_name("splits") / "nuscenes.json"
-CHALLENGE_SPLITS = ("train", "train_val", "val", "mini_train", "mini_val")
-NUM_IN_TRAIN_VAL = 200  # nuscenes.eval.prediction.splits: train_val = the first 200 train scenes
-DEFAULT_SPLITS = {  # data.source.version -> data-module split -> challenge split
-    "v1.0-trainval": {"train": "train", "val": "train_val", "test": "val"},
-    "v1.0-mini": {"train": "mini_train", "val": "mini_val", "test": "mini_val"},
-}
 _T = {name: i for i, name in enumerate(AGENT_TYPES)}
 READER_VERSION = 3  # 3: challenge splits from the devkit's scene lists (scene-keyed split file)
 
@@ -97,155 +81,6 @@ def quaternion_yaw(q) -> float:
     """Yaw (rotation about z) of a nuScenes quaternion [w, x, y, z]."""
     w, x, y, z = (float(v) for v in q)
     return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
-
-
-# ----------------------------------------------------------------------------- challenge splits
-@functools.cache
-def scene_lists() -> dict[str, list[str]]:
-    """The devkit's `create_splits_scenes()`: split -> scene names (train 700, val 150, test 150,
-    mini_train 8, mini_val 2, ...), as shipped in `SCENE_LISTS`."""
-    return json.loads(SCENE_LISTS.read_text())
-
-
-def challenge_scenes(name: str) -> list[str]:
-    """The scenes of prediction challenge split `name`, in the devkit's order (a new list)."""
-    if name not in CHALLENGE_SPLITS:
-        raise ValueError(f"{name!r} is not a challenge split ({', '.join(CHALLENGE_SPLITS)})")
-    if name == "train_val":
-        return scene_lists()["train"][:NUM_IN_TRAIN_VAL]
-    if name == "train":
-        return scene_lists()["train"][NUM_IN_TRAIN_VAL:]
-    return list(scene_lists()[name])
-
-
-def challenge_tokens(prediction_scenes: dict[str, list[str]], name: str) -> list[str]:
-    """`get_prediction_challenge_split(name)`: the tokens of the split's scenes, in scene order."""
-    return [t for scene in challenge_scenes(name) for t in prediction_scenes.get(scene, [])]
-
-
-def read_prediction_scenes(path: Path) -> dict[str, list[str]]:
-    """prediction_scenes.json, checked: `{scene name: ["<instance>_<sample>", ...]}`."""
-    fix = ("Use maps/prediction/prediction_scenes.json as the nuScenes map expansion ships it: "
-           '{"scene-0061": ["<instance>_<sample>", ...], ...}')
-    try:
-        table = json.loads(Path(path).read_text())
-    except ValueError as err:
-        raise InputError(path, f"is not valid JSON ({err})", fix) from err
-    if not isinstance(table, dict):
-        raise InputError(path, f"holds a {type(table).__name__}, expected an object keyed by "
-                         "scene name", fix)
-    if table and set(table) <= set(CHALLENGE_SPLITS):
-        raise InputError(path, f"is keyed by challenge split ({', '.join(sorted(table))}), not by "
-                         "scene name; mfp derives the splits from the devkit's scene lists", fix)
-    for scene, tokens in table.items():
-        if not isinstance(tokens, list) or not all(isinstance(t, str) for t in tokens):
-            raise InputError(path, f"maps to {str(tokens)[:60]!r}, expected a list of "
-                             "'<instance>_<sample>' strings", fix, field=scene)
-    return table
-
-
-def scene_names(table_dir: Path) -> set[str]:
-    """The names of the scenes in `table_dir/scene.json` (the version's scenes)."""
-    rows = load_table(table_dir, "scene")
-    check_records(table_dir / "scene.json", rows, {"name": _STRING})
-    return {r["name"] for r in rows}
-
-
-# ----------------------------------------------------------------------------- tables
-_TOKEN = (lambda v: isinstance(v, str), "a string token")
-_LINK = (lambda v: isinstance(v, str), "a string token ('' for none)")
-_STRING = (lambda v: isinstance(v, str), "a string")
-SCHEMA = {  # the fields the reader uses, per table: key -> (check, what it must be)
-    "sample": {"token": _TOKEN, "prev": _LINK, "next": _LINK},
-    "category": {"token": _TOKEN, "name": _STRING},
-    "instance": {"token": _TOKEN, "category_token": _TOKEN},
-    "sample_annotation": {
-        "instance_token": _TOKEN, "sample_token": _TOKEN,
-        "translation": (lambda v: _numbers(v, 2), f"a list of at least 2 finite numbers "
-                        f"within ±{MAX_ABS_COORD:g} m"),
-        "rotation": (lambda v: _numbers(v, 4, exact=True, limit=1e3),
-                     "a quaternion [w, x, y, z] of 4 finite numbers")},
-}
-
-
-def check_records(path: Path, rows: list, fields: dict) -> None:
-    """Every record has `fields` with the right types and finite values; otherwise an
-    `InputError` naming the table file, the record and the field."""
-    for i, r in enumerate(rows):
-        if not isinstance(r, dict):
-            raise InputError(path, f"record {i} is a {type(r).__name__}, not an object",
-                             "Re-extract the table")
-        for key, (ok, what) in fields.items():
-            if key not in r:
-                raise InputError(path, f"record {i} lacks the key", "Re-extract the table "
-                                 "(nuScenes v1.0 schema)", field=key)
-            if not ok(r[key]):
-                raise InputError(path, f"record {i} holds {str(r[key])[:60]!r}, expected "
-                                 f"{what}", "Re-extract the table", field=key)
-
-
-def load_table(table_dir: Path, name: str) -> list[dict]:
-    """`table_dir/<name>.json` as a list of records, or an `InputError` saying what is wrong."""
-    path = table_dir / f"{name}.json"
-    try:
-        with open(path) as f:
-            table = json.load(f)
-    except FileNotFoundError as err:
-        raise InputError(path, "is missing", f"data.root must hold <version>/{{{','.join(TABLES)}"
-                         "}.json and maps/prediction/prediction_scenes.json; check data.root "
-                         "and data.source.version") from err
-    except ValueError as err:
-        raise InputError(path, f"is not valid JSON ({err})", "Re-extract the table") from err
-    if not isinstance(table, list):
-        raise InputError(path, f"holds a {type(table).__name__}, expected a list of records",
-                         "Re-extract the table")
-    return table
-
-
-class NuScenesTables:
-    """The tables a prediction reader needs, indexed by token."""
-
-    def __init__(self, table_dir: Path):
-        self.dir = table_dir
-        raw = {name: load_table(table_dir, name) for name in TABLES}
-        for table, fields in SCHEMA.items():
-            check_records(table_dir / f"{table}.json", raw[table], fields)
-        try:
-            self.sample = {r["token"]: r for r in raw["sample"]}
-            self.category = {r["token"]: r["name"] for r in raw["category"]}
-            self.instance_category = {r["token"]: self.category[r["category_token"]]
-                                      for r in raw["instance"]}
-            self.ann: dict[tuple[str, str], dict] = {}
-            self.by_sample: dict[str, list[dict]] = {}
-            for r in raw["sample_annotation"]:
-                self.ann[(r["instance_token"], r["sample_token"])] = r
-                self.by_sample.setdefault(r["sample_token"], []).append(r)
-        except (KeyError, TypeError) as err:
-            raise InputError(table_dir, f"a record lacks the key {err} (or refers to a token that "
-                             "is not in its table)", "The tables must follow the nuScenes v1.0 "
-                             "schema; re-extract the data set", field=str(err)) from err
-
-
-def _numbers(v, n: int, exact: bool = False, limit: float = MAX_ABS_COORD) -> bool:
-    """v is a list of (at least, or exactly) n finite numbers within ±limit."""
-    if not isinstance(v, list) or len(v) < n or (exact and len(v) != n):
-        return False
-    return all(isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
-               and abs(x) <= limit for x in v[:n])
-
-
-_TABLE_CACHE: dict[tuple, NuScenesTables] = {}
-
-
-def load_tables(table_dir: Path) -> NuScenesTables:
-    """The tables of `table_dir`, parsed once per process (keyed by the files' sizes, mtimes)."""
-    key = (str(table_dir),) + tuple(
-        (p.stat().st_size, p.stat().st_mtime_ns) if p.exists() else None
-        for p in (table_dir / f"{n}.json" for n in TABLES))
-    if key not in _TABLE_CACHE:
-        _TABLE_CACHE.clear()  # one database per process at a time: they are large
-        _TABLE_CACHE[key] = NuScenesTables(table_dir)
-    return _TABLE_CACHE[key]
 
 
 def token_scene(db: NuScenesTables, token: str, timing: Timing, neighbor_categories: tuple,
@@ -431,7 +266,7 @@ class NuScenesSource(SkipReporting, SceneSource):
         return {
             "source": self.name, "reader_version": READER_VERSION, "split": split,
             "challenge_split": self.split_names.get(split), "version": self.version,
-            "challenge_scenes": _scene_list_key(self.split_names.get(split)),
+            "challenge_scenes": scene_list_key(self.split_names.get(split)),
             "neighbor_categories": list(self.neighbor_categories), "radius": self.radius,
             "max_neighbors": self.max_neighbors, "heading": self.heading,
             "tokens_per_unit": self.tokens_per_unit, "on_error": self.on_error,
@@ -439,10 +274,3 @@ class NuScenesSource(SkipReporting, SceneSource):
             "files": file_list_fingerprint([tables / f"{n}.json" for n in TABLES] + [split_file],
                                            self.input_root()),
         }
-
-
-def _scene_list_key(name: str | None) -> str | None:
-    """A short hash of the challenge split's scene list (a new devkit list rebuilds the cache)."""
-    if name is None:
-        return None
-    return hashlib.sha1("\n".join(challenge_scenes(name)).encode()).hexdigest()[:16]

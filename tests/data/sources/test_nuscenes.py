@@ -20,12 +20,11 @@ from _realdata import FIXTURES, datamodule_from_config
 from mfp.data.batch import AGENT_TYPES
 from mfp.data.frames import to_global_frame
 from mfp.data.sources._inputs import InputError
-from mfp.data.sources.nuscenes import (
+from mfp.data.sources.nuscenes import NuScenesSource, quaternion_yaw
+from mfp.data.sources.nuscenes_splits import (
     NUM_IN_TRAIN_VAL,
-    NuScenesSource,
     challenge_scenes,
     challenge_tokens,
-    quaternion_yaw,
     read_prediction_scenes,
     scene_lists,
 )

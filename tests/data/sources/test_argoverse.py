@@ -384,11 +384,14 @@ def test_malformed_errors_name_line_and_field_for_the_new_cases(tmp_path):
 def test_parsing_imports_no_pandas(sample_dir):
     """pyarrow's `to_numpy` and `pa.array` import pandas (~0.3 s in every worker); the parser
     uses neither."""
-    code = ("import sys; from mfp.data.sources.argoverse import read_sequence; "
+    # the answer is printed and the process leaves with os._exit: what is checked is the imports,
+    # not the interpreter's teardown of pyarrow's and torch's thread pools
+    code = ("import os, sys; from mfp.data.sources.argoverse import read_sequence; "
             f"read_sequence({str(sample_dir / 'data' / '2645.csv')!r}); "
-            "assert 'pyarrow' in sys.modules and 'pandas' not in sys.modules, 'pandas imported'")
-    subprocess.run([sys.executable, "-c", code], check=True,
-                   cwd=Path(__file__).resolve().parents[3])
+            "print('pyarrow' in sys.modules, 'pandas' in sys.modules, flush=True); os._exit(0)")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          cwd=Path(__file__).resolve().parents[3], timeout=120)
+    assert proc.stdout.split() == ["True", "False"], proc.stdout + proc.stderr
 
 
 def test_missing_root_and_split_name_the_layout_and_the_key(tmp_path):

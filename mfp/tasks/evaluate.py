@@ -41,7 +41,10 @@ def validate_and_test(s: Session, ckpt: str | None, record: RunRecord) -> None:
 
 
 def run(cfg: DictConfig, out: Path, record: RunRecord) -> None:
-    with session(cfg, out, record, stage=None, roles=("val", "test")) as s:
+    # Without a checkpoint (a parameter-free baseline) nothing has recorded the patch loss's
+    # `scale: auto`: the training split supplies it, so the reported losses equal task=train's
+    roles = ("val", "test") if cfg.get("ckpt_path") else ("train", "val", "test")
+    with session(cfg, out, record, stage=None, roles=roles) as s:
         require_checkpoint("eval", s)
         record.checkpoint = s.ckpt
         validate_and_test(s, s.ckpt, record)

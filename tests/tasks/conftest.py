@@ -8,13 +8,8 @@ import sys
 from pathlib import Path
 
 import pytest
-from hydra import compose, initialize_config_dir
-from hydra.core.global_hydra import GlobalHydra
-from hydra.core.hydra_config import HydraConfig
-from omegaconf import open_dict
 
-import mfp.config  # noqa: F401  (registers the schemas)
-from mfp.build import CONF_DIR
+from mfp.build import compose_config
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -60,19 +55,10 @@ def compose_cfg(tmp_path, cache_dir):
     """compose(overrides) -> the config a `python -m mfp.run ...` would get, output in tmp_path."""
 
     def _compose(overrides=(), output: Path | None = None, tiny_settings: bool = True):
-        GlobalHydra.instance().clear()
-        with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
-            ov = (tiny(tmp_path, cache_dir, overrides) if tiny_settings else []) + list(overrides)
-            cfg = compose(config_name="config", overrides=ov, return_hydra_config=True)
-        out = output or tmp_path / "run"
-        HydraConfig().set_config(cfg)
-        with open_dict(cfg):
-            cfg.paths.output_dir = str(out)
-            del cfg["hydra"]  # the task function never sees it in a real run
-        return cfg
+        ov = (tiny(tmp_path, cache_dir, overrides) if tiny_settings else []) + list(overrides)
+        return compose_config([*ov, f"paths.output_dir={output or tmp_path / 'run'}"])
 
-    yield _compose
-    GlobalHydra.instance().clear()
+    return _compose
 
 
 def run_cli(args: list[str], cwd: Path, timeout: int = 300) -> subprocess.CompletedProcess:

@@ -195,6 +195,8 @@ class PlotValidationScenes(L.Callback):
             out = pl_module.net(batch.to(pl_module.device))
         pl_module.train(was_training)
         out = {k: v.cpu() for k, v in out.items()}
+        if not all(bool(torch.isfinite(v).all()) for v in out.values()):
+            return  # a diverged model: nothing to draw, the training module stops the run
         fig = viz.plot_grid(viz.batch_items(batch, out), cols=self.cols,
                             suptitle=f"validation scenes, epoch {epoch}")
         for lg in trainer.loggers:

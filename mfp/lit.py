@@ -6,6 +6,15 @@ the total loss and each of its terms logged per stage, the data set's metric col
 stage (with per-manoeuvre breakdowns), AdamW with linear warm-up and cosine decay, and a guard
 that stops training on a non-finite loss naming the scenes of the offending batch (or skips the
 step, counted and logged, when `skip_nonfinite` is set).
+
+Under DDP every rank takes the same decision at the same step: the non-finite flag is
+all-reduced, and a skipped step still runs backward (on a zero loss, so the gradient
+all-reduce of every rank meets) and then drops the gradients, so the optimizer leaves every
+weight as it is; `training_step` never returns None. With a gradient scaler (fp16 mixed
+precision) inf/NaN gradients are the scaler's ordinary overflow steps: it skips them and
+lowers the scale, and only a non-finite *loss*, or gradients still non-finite at a loss scale
+below 1, count as the model's failure. A non-finite validation metric while fitting raises
+`ModelDivergedError` naming the epoch.
 """
 
 from __future__ import annotations
@@ -19,9 +28,17 @@ import lightning as L
 import numpy as np
 import torch
 from torch import nn
+from torchmetrics.aggregation import SumMetric
 
 from mfp.data.batch import AGENT_TYPES, MANEUVERS, SceneBatch
 from mfp.data.frames import to_global_frame_batch
+from mfp.distributed import (
+    any_rank,
+    exit_with_parent,
+    gather_objects,
+    launched_by_parent,
+    note_launcher,
+)
 from mfp.losses import TrajectoryLoss
 from mfp.metrics.modules import build_metrics
 
@@ -30,6 +47,14 @@ log = logging.getLogger(__name__)
 
 class NonFiniteLossError(RuntimeError):
     """Training produced a NaN/inf loss or gradient; the message names the batch's scenes."""
+
+
+class ModelDivergedError(RuntimeError):
+    """A validation metric became NaN/inf while fitting: the model diverged at `epoch`."""
+
+    def __init__(self, message: str, epoch: int):
+        super().__init__(message)
+        self.epoch = int(epoch)
 
 
 def rng_states() -> dict:
@@ -98,6 +123,7 @@ class TrajectoryLitModule(L.LightningModule):
         group_metrics: bool = True,
     ) -> None:
         super().__init__()
+        note_launcher()  # before the trainer starts ranks: they die with this process
         self.save_hyperparameters(ignore=["net", "loss"], logger=False)
         self.net = net
         self.loss_fn = loss if loss is not None else TrajectoryLoss()
@@ -105,7 +131,10 @@ class TrajectoryLitModule(L.LightningModule):
         groups = {"maneuver": MANEUVERS, "agent_type": AGENT_TYPES} if group_metrics else None
         self.val_metrics = build_metrics(convention, ks, prefix="val/", groups=groups)
         self.test_metrics = build_metrics(convention, ks, prefix="test/", groups=groups)
+        # scenes each evaluation saw, summed over ranks: `val/num_scenes` in metrics.json
+        self.scene_counts = nn.ModuleDict({"val": SumMetric(), "test": SumMetric()})
         self.skipped_steps = 0
+        self._skip_step = False  # the current step's gradients are to be dropped
         self._batch_ids: list[str] = []
         self._rng_to_restore: dict | None = None
 
@@ -127,17 +156,33 @@ class TrajectoryLitModule(L.LightningModule):
         self.log_dict({f"{stage}/loss_{k}": v for k, v in losses.items() if k != "loss"},
                       on_step=on_step, on_epoch=True, batch_size=batch_size, sync_dist=sync)
 
-    def training_step(self, batch: SceneBatch, batch_idx: int):
+    def setup(self, stage: str) -> None:
+        # a rank that a launcher started dies with it (a killed launcher leaves no rank behind)
+        if self.trainer.world_size > 1 and launched_by_parent(self.trainer.local_rank):
+            exit_with_parent()
+
+    def training_step(self, batch: SceneBatch, batch_idx: int) -> torch.Tensor:
         self._batch_ids = list(batch.scene_id)
         out = self.net(batch)
         losses = self._losses(batch, out)
-        if not torch.isfinite(losses["loss"]):
+        finite = bool(torch.isfinite(losses["loss"]))
+        if not any_rank(not finite, self.device):
+            self._log_losses("train", losses, batch.batch_size)
+            return losses["loss"]
+        here = None
+        if not finite:
             terms = ", ".join(f"{k}={float(v):.4g}" for k, v in losses.items())
-            self._nonfinite(f"non-finite training loss at epoch {self.current_epoch}, batch "
-                            f"{batch_idx} ({terms}); scenes: {_scene_list(batch.scene_id)}")
-            return None
-        self._log_losses("train", losses, batch.batch_size)
-        return losses["loss"]
+            rank = f"rank {self.global_rank}: " if self.trainer.world_size > 1 else ""
+            here = f"{rank}batch {batch_idx} ({terms}); scenes: {_scene_list(batch.scene_id)}"
+        reports = "; ".join(r for r in gather_objects(here) if r)
+        self._nonfinite(f"non-finite training loss at epoch {self.current_epoch}, {reports}")
+        self._skip_step = True
+        return self._zero_loss()
+
+    def _zero_loss(self) -> torch.Tensor:
+        """0, reaching every trainable parameter: backward gives zero gradients everywhere, so
+        DDP's gradient all-reduce runs on this rank as on the others."""
+        return torch.stack([p.sum() for p in self.net.parameters() if p.requires_grad]).sum() * 0.0
 
     def _nonfinite(self, msg: str) -> None:
         """Stop with `msg`, or (skip_nonfinite) count, log and go on without this step."""
@@ -148,16 +193,35 @@ class TrajectoryLitModule(L.LightningModule):
         log.warning("skipping step: %s (%d skipped so far)", msg, self.skipped_steps)
         self.log("train/skipped_steps", float(self.skipped_steps), on_step=True, batch_size=1)
 
+    def _grad_scaler(self):
+        """The fp16 mixed-precision gradient scaler in use, or None."""
+        scaler = getattr(self.trainer.precision_plugin, "scaler", None)
+        return scaler if scaler is not None and scaler.is_enabled() else None
+
     def on_before_optimizer_step(self, optimizer) -> None:
         """A finite loss can still give NaN/inf gradients (an overflow in backward): stop naming
         the batch's scenes, or drop the gradients so the optimizer leaves every weight as it is.
-        Runs before gradient clipping, which would spread one NaN over every parameter."""
+        Runs before gradient clipping, which would spread one NaN over every parameter.
+
+        The gradients are the same on every rank here (DDP all-reduced them), so the ranks
+        agree without another collective. With a gradient scaler they are unscaled already,
+        and non-finite ones make the scaler skip the step and halve its scale: only once the
+        scale is below 1 (the gradients overflow unscaled) is that the model's failure.
+        """
+        if self._skip_step:  # a skipped non-finite loss: zero gradients, no step
+            self._skip_step = False
+            optimizer.zero_grad(set_to_none=True)
+            return
+        scaler = self._grad_scaler()
+        if scaler is not None and scaler.get_scale() >= 1.0:
+            return
         grads = [p.grad for g in optimizer.param_groups for p in g["params"] if p.grad is not None]
         if not grads or all(bool(torch.isfinite(g).all()) for g in grads):
             return
         names = [n for n, p in self.named_parameters()
                  if p.grad is not None and not bool(torch.isfinite(p.grad).all())]
-        self._nonfinite(f"non-finite gradients at epoch {self.current_epoch}, step "
+        scale = f" at loss scale {scaler.get_scale():.3g}" if scaler is not None else ""
+        self._nonfinite(f"non-finite gradients{scale} at epoch {self.current_epoch}, step "
                         f"{self.global_step} (in {len(names)} parameters, first {names[:3]}); "
                         f"scenes: {_scene_list(self._batch_ids)}")
         optimizer.zero_grad(set_to_none=True)
@@ -189,6 +253,7 @@ class TrajectoryLitModule(L.LightningModule):
         metrics.update(out["traj"].float(), batch.fut[:, 0].float(), probs=probs,
                        valid=batch.fut_mask[:, 0], maneuver=batch.maneuver,
                        agent_type=batch.agent_type[:, 0])
+        self.scene_counts[stage].update(float(batch.batch_size))
 
     def validation_step(self, batch: SceneBatch, batch_idx: int) -> None:
         self._eval_step("val", batch, self.val_metrics)
@@ -196,18 +261,35 @@ class TrajectoryLitModule(L.LightningModule):
     def test_step(self, batch: SceneBatch, batch_idx: int) -> None:
         self._eval_step("test", batch, self.test_metrics)
 
-    def _log_metrics(self, metrics) -> None:
+    def _log_metrics(self, stage: str, metrics) -> None:
         values = metrics.compute()  # MetricCollection flattens the per-group dicts
-        # a group that saw no sample is absent; NaNs would poison dashboards and checkpoints
-        values = {k: v for k, v in values.items() if torch.isfinite(v)}
-        self.log_dict(values, sync_dist=False)  # torchmetrics already reduced across ranks
+        scenes = self.scene_counts[stage].compute()
+        self.scene_counts[stage].reset()
         metrics.reset()
+        # computed values are reduced over ranks already: every rank decides alike
+        # (overall metrics first, then the per-group breakdowns)
+        bad = sorted((k for k, v in values.items() if not torch.isfinite(v)),
+                     key=lambda k: (k.count("/"), k))
+        if scenes > 0:
+            values[f"{stage}/num_scenes"] = scenes
+        if bad and scenes > 0 and stage == "val" and self.trainer.state.fn == "fit":
+            msg = (f"the model diverged at epoch {self.current_epoch}: validation "
+                   f"{', '.join(f'{k}={float(values[k])}' for k in bad[:8])}"
+                   f"{f' (and {len(bad) - 8} more)' if len(bad) > 8 else ''} are not finite. "
+                   "Lower model.lr, keep "
+                   "trainer.gradient_clip_val, or resume from an earlier checkpoint.")
+            log.error(msg)
+            raise ModelDivergedError(msg, self.current_epoch)
+        if bad:  # evaluating a checkpoint: NaNs would poison dashboards and tables
+            log.warning("%s metrics %s are not finite; left out", stage, bad)
+        values = {k: v for k, v in values.items() if k not in bad}
+        self.log_dict(values, sync_dist=False)  # torchmetrics already reduced across ranks
 
     def on_validation_epoch_end(self) -> None:
-        self._log_metrics(self.val_metrics)
+        self._log_metrics("val", self.val_metrics)
 
     def on_test_epoch_end(self) -> None:
-        self._log_metrics(self.test_metrics)
+        self._log_metrics("test", self.test_metrics)
 
     def predict_step(self, batch: SceneBatch, batch_idx: int) -> dict:
         """Predictions of the target in the data set's global frame (float64), with probabilities."""

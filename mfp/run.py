@@ -43,6 +43,7 @@ import torch  # noqa: E402
 from omegaconf import DictConfig, OmegaConf  # noqa: E402
 
 import mfp.config  # noqa: E402,F401  (registers the structured-config schemas)
+from mfp.distributed import gather_predictions, is_global_zero  # noqa: E402
 
 log = logging.getLogger("mfp.run")
 CONF_DIR = str(Path(__file__).resolve().parent.parent / "conf")
@@ -221,14 +222,17 @@ def run(cfg: DictConfig) -> float | None:
         _run_task(cfg, task, out, result, loggers)
         result["status"] = "ok"
     except BaseException as err:
-        result["status"] = "failed"
+        from mfp.lit import ModelDivergedError
+
+        result["status"] = "diverged" if isinstance(err, ModelDivergedError) else "failed"
         result["error"] = f"{type(err).__name__}: {err}"
         raise
     finally:
         result["wall_time_s"] = time.perf_counter() - started
-        _learning_curves(out, str(cfg.data.get("main_metric") or cfg.get("optimized_metric")),
-                         result)
-        write_json(out / "metrics.json", result)
+        if is_global_zero():  # one writer per run, whatever the number of processes
+            _learning_curves(out, str(cfg.data.get("main_metric") or cfg.get("optimized_metric")),
+                             result)
+            write_json(out / "metrics.json", result)
         _finish_loggers(loggers)
     metric = cfg.get("optimized_metric")
     for stage in ("val", "test"):
@@ -316,7 +320,8 @@ def _run_task(cfg: DictConfig, task: str, out: Path, result: dict, loggers: list
         if module.trainable and ckpt is None:
             raise ValueError("task=plot needs ckpt_path=<checkpoint> for a trained model "
                              "(random weights would be plotted otherwise)")
-        result.update(_plot(cfg, module, datamodule, ckpt, out))
+        if is_global_zero():
+            result.update(_plot(cfg, module, datamodule, ckpt, out))
     else:
         raise ValueError(f"task={task} is not one of train, eval, predict, plot, bench, export")
 
@@ -354,23 +359,6 @@ SUBMISSION_FILES = {  # source name -> (writer in mfp.data.writers, file name)
 }
 
 
-def _gather(trainer, ids: list, traj: np.ndarray, probs: np.ndarray):
-    """All ranks' predictions on every rank (DDP); one rank's own otherwise."""
-    if trainer.world_size <= 1 or not torch.distributed.is_initialized():
-        return ids, traj, probs
-    parts = [None] * trainer.world_size
-    torch.distributed.all_gather_object(parts, (ids, traj, probs))
-    seen, out_ids, out_traj, out_probs = set(), [], [], []
-    for p_ids, p_traj, p_probs in parts:  # a DistributedSampler may repeat scenes to even out
-        for i, sid in enumerate(p_ids):
-            if sid not in seen:
-                seen.add(sid)
-                out_ids.append(sid)
-                out_traj.append(p_traj[i])
-                out_probs.append(p_probs[i])
-    return out_ids, np.stack(out_traj), np.stack(out_probs)
-
-
 def _predict(trainer, module, datamodule, ckpt, out: Path) -> dict:
     """Global-frame predictions of the predict split, and the data set's submission file."""
     kw = {"ckpt_path": ckpt} if ckpt else {}
@@ -378,9 +366,9 @@ def _predict(trainer, module, datamodule, ckpt, out: Path) -> dict:
     ids = [s for b in batches for s in b["scene_id"]]
     traj = torch.cat([b["traj"] for b in batches]).numpy()
     probs = torch.cat([b["probs"] for b in batches]).numpy()
-    ids, traj, probs = _gather(trainer, ids, traj, probs)
+    ids, traj, probs = gather_predictions(ids, traj, probs)
     result = {"num_predictions": len(ids)}
-    if not trainer.is_global_zero:
+    if not is_global_zero():
         return result
     path = out / "predictions.npz"
     np.savez(path, scene_id=np.array(ids), traj=traj, probs=probs)

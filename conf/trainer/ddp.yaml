@@ -1,4 +1,5 @@
-# Multi-GPU data parallel. Batch size is per device (data.batch_size).
+# Multi-GPU data parallel, one process per device (Lightning's subprocess launcher; on SLURM or
+# torchrun the scheduler starts the processes). Batch size is per device (data.batch_size).
 defaults:
   - default
 strategy: ddp
@@ -6,5 +7,3 @@ accelerator: gpu
 devices: 4
 num_nodes: 1
 sync_batchnorm: true
-# the data module splits batches across ranks itself (size-bucketed batch sampler)
-use_distributed_sampler: false

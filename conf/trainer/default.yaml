@@ -16,3 +16,7 @@ enable_model_summary: true
 enable_progress_bar: true
 num_sanity_val_steps: 1
 skip_nonfinite: false
+# The data module shards batches by rank itself (mfp/data/datamodule.py: the same number of
+# batches on every rank, each evaluation scene counted once); Lightning's own sampler would
+# shard a second time.
+use_distributed_sampler: false

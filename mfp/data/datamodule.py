@@ -15,6 +15,11 @@ loader starts there, so a run killed mid-epoch and resumed trains on exactly the
 uninterrupted run would. Loaders draw from their own generator, never the global torch RNG, so
 dropout's random stream does not depend on how often loaders were iterated. (With
 `augment_rotation`, the one batch prefetched before the RNG state is restored gets another angle.)
+
+Several processes (DDP): the loaders shard by the trainer's rank themselves (the trainer configs
+set `use_distributed_sampler: false`), so that every rank runs the same number of batches per
+epoch and validation/test count each scene once (`SizeBucketBatchSampler`); the predict split
+is strided over the ranks and gathered back by `mfp.distributed.gather_predictions`.
 """
 
 from __future__ import annotations
@@ -71,6 +76,10 @@ class RandomRotation:
         return rotate_batch(batch, angle)
 
 
+def _ceil_div(a: int, b: int) -> int:
+    return -(-a // b)
+
+
 class SizeBucketBatchSampler(torch.utils.data.Sampler[list[int]]):
     """Batches of scenes with similar agent counts, so padding costs little.
 
@@ -80,7 +89,15 @@ class SizeBucketBatchSampler(torch.utils.data.Sampler[list[int]]):
     cut into batches, and the batches shuffled again (the length-grouping of NLP loaders). For
     evaluation (`shuffle=False`) scenes are simply taken in order of agent count.
 
-    Under DDP each rank takes every world_size-th batch of the same permutation.
+    Under DDP every rank gets the same number of batches, or the ranks with fewer would leave
+    the others waiting in the gradient all-reduce (and an evaluation rank would be one
+    `sync_dist` short). Training, like Lightning's `DistributedSampler`: the epoch's batches
+    are padded by repeating its first batches up to a multiple of `world_size`
+    (`drop_last=True` drops the remainder instead, with the incomplete last batch), and each
+    rank takes every world_size-th batch of the same permutation. Evaluation repeats nothing,
+    so metrics count every scene exactly once: the scenes (in order of agent count) are cut
+    into `world_size` x ceil(N / (world_size x batch_size)) batches of near-equal size, at
+    most `batch_size` each, dealt round-robin to the ranks.
 
     Resuming: `start_at(epoch, batch)` makes the next iteration serve that epoch's batches from
     index `batch` on (the ones a killed run had not trained on yet), so a resumed run sees the
@@ -111,21 +128,34 @@ class SizeBucketBatchSampler(torch.utils.data.Sampler[list[int]]):
         self.epoch, self._skip = int(epoch), int(batch)
 
     def _batches(self, epoch: int) -> list[list[int]]:
+        """This rank's batches of epoch `epoch`."""
         n = len(self.counts)
-        if self.shuffle:
-            g = torch.Generator().manual_seed(self.seed + epoch)
-            order = torch.randperm(n, generator=g)
-            pools = [order[i:i + self.pool] for i in range(0, n, self.pool)]
-            pools = [p[torch.argsort(self.counts[p], stable=True)] for p in pools]
-            batches = [b.tolist() for p in pools for b in p.split(self.batch_size)]
-            perm = torch.randperm(len(batches), generator=g).tolist()
-            batches = [batches[i] for i in perm]
-        else:
+        if not self.shuffle:
             order = torch.argsort(self.counts, stable=True)
-            batches = [b.tolist() for b in order.split(self.batch_size)]
+            if self.world_size == 1:
+                return [b.tolist() for b in order.split(self.batch_size)]
+            if n < self.world_size:
+                raise ValueError(f"{n} evaluation scenes cannot give each of the {self.world_size} "
+                                 "ranks a batch: evaluate on fewer devices (trainer.devices)")
+            parts = order.tensor_split(self.world_size * self._per_rank_eval())
+            return [b.tolist() for b in parts[self.rank::self.world_size]]
+        g = torch.Generator().manual_seed(self.seed + epoch)
+        order = torch.randperm(n, generator=g)
+        pools = [order[i:i + self.pool] for i in range(0, n, self.pool)]
+        pools = [p[torch.argsort(self.counts[p], stable=True)] for p in pools]
+        batches = [b.tolist() for p in pools for b in p.split(self.batch_size)]
+        perm = torch.randperm(len(batches), generator=g).tolist()
+        batches = [batches[i] for i in perm]
         if self.drop_last:
             batches = [b for b in batches if len(b) == self.batch_size]
+            batches = batches[:len(batches) - len(batches) % self.world_size]
+        else:
+            short = -len(batches) % self.world_size
+            batches += (batches * (1 + short // max(1, len(batches))))[:short]
         return batches[self.rank::self.world_size]
+
+    def _per_rank_eval(self) -> int:
+        return _ceil_div(len(self.counts), self.world_size * self.batch_size)
 
     def __iter__(self):
         # A generator: nothing happens until the first batch is asked for. DataLoader calls
@@ -143,8 +173,11 @@ class SizeBucketBatchSampler(torch.utils.data.Sampler[list[int]]):
 
     def __len__(self) -> int:
         n = len(self.counts)
-        full = n // self.batch_size if self.drop_last else -(-n // self.batch_size)
-        return len(range(self.rank, full, self.world_size))
+        if not self.shuffle:
+            return _ceil_div(n, self.batch_size) if self.world_size == 1 else self._per_rank_eval()
+        if self.drop_last:
+            return (n // self.batch_size) // self.world_size
+        return _ceil_div(_ceil_div(n, self.batch_size), self.world_size)
 
 
 class TrajectoryDataModule(L.LightningDataModule):
@@ -170,7 +203,8 @@ class TrajectoryDataModule(L.LightningDataModule):
             their source as `${..root}`, the module only keeps it for logs.
         fold: the fold of a cross-validated data set (ETH/UCY's held-out scene, `data.fold=hotel`),
             handed to the source the same way.
-        bucket_by_size: batch scenes of similar agent counts together (much less padding).
+        bucket_by_size: batch scenes of similar agent counts together (much less padding);
+            off, the same sampler deals batches of random scenes.
         seed: seed of the training order.
     """
 
@@ -271,24 +305,29 @@ class TrajectoryDataModule(L.LightningDataModule):
         # dropout's random stream is the same whether or not a run was interrupted and resumed
         # (DataLoader draws its workers' base seed from this generator at every iter()).
         common["generator"] = torch.Generator().manual_seed(self.seed)
-        # predict keeps the data set's order (Lightning also rebuilds its batch sampler there)
-        if self.bucket_by_size and role != "predict":
-            rank, world = 0, 1
-            if self.trainer is not None and train:
-                rank, world = self.trainer.global_rank, self.trainer.world_size
-            sampler = SizeBucketBatchSampler(ds.counts, batch_size, shuffle=shuffle, seed=self.seed,
-                                             rank=rank, world_size=world)
-            if self.trainer is not None and train:
-                sampler.set_epoch(self.trainer.current_epoch)
-                self._resume_sampler(sampler)
-                self.train_sampler = sampler
-            return DataLoader(ds, batch_sampler=sampler, **common)
-        if train and self.trainer is not None and self.trainer.world_size > 1:
-            sampler = torch.utils.data.DistributedSampler(
-                ds, num_replicas=self.trainer.world_size, rank=self.trainer.global_rank,
-                shuffle=shuffle, seed=self.seed)
+        rank, world = self._ranks()
+        if role == "predict":
+            # the data set's order (Lightning rebuilds a predict loader's batch sampler anyway);
+            # under DDP a strided share per rank, padded to equal counts with repeats that
+            # mfp.distributed.gather_predictions drops again
+            sampler = None if world == 1 else torch.utils.data.DistributedSampler(
+                ds, num_replicas=world, rank=rank, shuffle=False)
             return DataLoader(ds, batch_size=batch_size, sampler=sampler, **common)
-        return DataLoader(ds, batch_size=batch_size, shuffle=shuffle, drop_last=False, **common)
+        # without bucketing all scenes share one size: the same sampler deals random batches
+        counts = ds.counts if self.bucket_by_size else torch.zeros(len(ds), dtype=torch.long)
+        sampler = SizeBucketBatchSampler(counts, batch_size, shuffle=shuffle, seed=self.seed,
+                                         rank=rank, world_size=world)
+        if self.trainer is not None and train:
+            sampler.set_epoch(self.trainer.current_epoch)
+            self._resume_sampler(sampler)
+            self.train_sampler = sampler
+        return DataLoader(ds, batch_sampler=sampler, **common)
+
+    def _ranks(self) -> tuple[int, int]:
+        """(global rank, world size) of the trainer's processes; (0, 1) without a trainer."""
+        if self.trainer is None:
+            return 0, 1
+        return int(self.trainer.global_rank), int(self.trainer.world_size)
 
     # ----------------------------------------------------------------------------- resuming
     def state_dict(self) -> dict:

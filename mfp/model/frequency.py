@@ -148,9 +148,11 @@ class MoEFrequencyFilter(nn.Module):
         Normalising rescales every non-DC bin by 1 / sigma and zeroes the DC bin, and sigma^2 is
         the power of the non-DC bins (Parseval: var = sum_f w_f |X_f|^2 / T^2, w_f = 2 but 1 at
         Nyquist), so |X_norm,f| = sqrt(|X_f|^2 / (var + eps) + 1e-12) needs no pass over time."""
-        re, im = spectrum[..., : self.bins, :], spectrum[..., self.bins :, :]
+        # float32 and no matmul (which fp16 autocast would run in half): |X|^2 of an embedded
+        # history overflows fp16's 65504, and inf / inf would make every gate NaN
+        re, im = spectrum[..., : self.bins, :].float(), spectrum[..., self.bins :, :].float()
         power = re.square() + im.square()  # [B', F, C]
-        var = torch.matmul(self.parseval, power).unsqueeze(-2)  # [B', 1, C]
+        var = (self.parseval.unsqueeze(-1) * power).sum(dim=-2, keepdim=True)  # [B', 1, C]
         magnitude = (power * self.ac / (var + self.eps) + 1e-12).sqrt().mean(dim=-1)
         return self.gate(magnitude).softmax(dim=-1)
 

@@ -171,8 +171,68 @@ def test_size_buckets_cover_every_scene_once_with_less_padding(tmp_path, small_s
     random_batches = torch.randperm(len(counts), generator=g).split(16)
     padded_random = sum(len(b) * int(counts[b].max()) for b in random_batches)
     assert padded < 0.75 * padded_random
-    # two DDP ranks see disjoint batches that together cover the epoch
-    r0 = list(SizeBucketBatchSampler(counts, 16, True, seed=3, rank=0, world_size=2))
-    r1 = list(SizeBucketBatchSampler(counts, 16, True, seed=3, rank=1, world_size=2))
-    assert sorted(i for b in r0 + r1 for i in b) == list(range(len(counts)))
-    assert len(SizeBucketBatchSampler(counts, 16, True, rank=1, world_size=2)) == len(r1)
+
+
+def _ranks(counts, batch_size, world, **kw):
+    from mfp.data.datamodule import SizeBucketBatchSampler
+
+    samplers = [SizeBucketBatchSampler(counts, batch_size, rank=r, world_size=world, **kw)
+                for r in range(world)]
+    return samplers, [list(s) for s in samplers]
+
+
+@pytest.mark.parametrize(("n", "world"), [(2600, 4), (300, 2), (45, 2), (17, 3), (5, 4)])
+def test_every_rank_trains_on_as_many_batches_padded_by_repeats(n, world):
+    # 2,600 scenes / 64 on 4 ranks: 41 batches, which gave rank 0 an 11th step that waited forever
+    counts = torch.randint(1, 60, (n,), generator=torch.Generator().manual_seed(n))
+    batch_size = 64 if n > 1000 else 4
+    samplers, epochs = _ranks(counts, batch_size, world, shuffle=True, seed=1)
+    assert len({len(e) for e in epochs}) == 1
+    assert all(len(s) == len(epochs[0]) for s in samplers)
+    # the epoch's whole permutation, then as few of its first batches again as evens it out
+    single = _ranks(counts, batch_size, 1, shuffle=True, seed=1)[1][0]
+    repeats = len(epochs[0]) * world - len(single)
+    assert 0 <= repeats < world or len(single) < world
+    served = sorted(i for e in epochs for b in e for i in b)
+    padded = single + (single * world)[:repeats]
+    assert served == sorted(i for b in padded for i in b)
+    assert set(served) == set(range(n))
+
+
+@pytest.mark.parametrize(("n", "world"), [(2600, 4), (300, 2), (45, 2), (17, 3)])
+def test_drop_last_trains_on_as_many_full_batches_without_repeats(n, world):
+    counts = torch.randint(1, 60, (n,), generator=torch.Generator().manual_seed(n))
+    samplers, epochs = _ranks(counts, 4, world, shuffle=True, seed=1, drop_last=True)
+    assert len({len(e) for e in epochs}) == 1 and len(samplers[0]) == len(epochs[0])
+    served = [i for e in epochs for b in e for i in b]
+    assert len(served) == len(set(served)) and all(len(b) == 4 for e in epochs for b in e)
+    assert len(served) > n - 4 * world - 4
+
+
+@pytest.mark.parametrize(("n", "world"), [(201, 2), (45, 2), (48, 2), (7, 3), (400, 4), (3, 3)])
+def test_evaluation_ranks_see_each_scene_once_in_as_many_batches(n, world):
+    counts = torch.randint(1, 60, (n,), generator=torch.Generator().manual_seed(n))
+    samplers, epochs = _ranks(counts, 16, world, shuffle=False)
+    assert len({len(e) for e in epochs}) == 1 and len(samplers[0]) == len(epochs[0])
+    served = sorted(i for e in epochs for b in e for i in b)
+    assert served == list(range(n))
+    assert all(1 <= len(b) <= 16 for e in epochs for b in e)
+
+
+def test_evaluation_on_more_ranks_than_scenes_is_refused():
+    from mfp.data.datamodule import SizeBucketBatchSampler
+
+    with pytest.raises(ValueError, match="trainer.devices"):
+        list(SizeBucketBatchSampler(torch.ones(2), 16, shuffle=False, rank=0, world_size=3))
+
+
+def test_rank_order_is_deterministic_and_resumes_mid_epoch():
+    counts = torch.randint(1, 60, (300,), generator=torch.Generator().manual_seed(0))
+    _, first = _ranks(counts, 16, 2, shuffle=True, seed=5)
+    samplers, again = _ranks(counts, 16, 2, shuffle=True, seed=5)
+    assert first == again
+    second = [list(s) for s in samplers]  # epoch 1: another order, still even
+    assert second != first and len(second[0]) == len(second[1])
+    for rank, s in enumerate(samplers):
+        s.start_at(1, 3)
+        assert list(s) == second[rank][3:]

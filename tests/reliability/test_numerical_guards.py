@@ -12,7 +12,7 @@ import torch
 
 import mfp.run
 from mfp.data.batch import Scene, collate_scenes
-from mfp.lit import NonFiniteLossError
+from mfp.lit import ModelDivergedError, NonFiniteLossError
 from mfp.model.network import MFPNet
 from mfp.run import run
 
@@ -115,3 +115,73 @@ def test_extreme_but_valid_inputs_give_finite_predictions(train_mode):
     if train_mode:  # and the gradients of a loss on them are finite too
         (out["traj"].square().mean() + out["logits"].square().mean()).backward()
         assert all(torch.isfinite(p.grad).all() for p in net.parameters() if p.grad is not None)
+
+
+FP16_ON_CPU = ["trainer.precision=null", "+trainer.plugins=[{_target_:lightning.pytorch.plugins."
+               "precision.MixedPrecision,precision:16-mixed,device:cpu}]"]
+
+
+def test_fp16_overflow_steps_are_the_scalers_to_skip(compose_cfg, tmp_path, monkeypatch):
+    # inf/NaN gradients from a finite loss are what fp16 overflow looks like: the gradient
+    # scaler skips that step and halves its scale, training goes on and nothing is counted
+    poison_a_scene(monkeypatch, "grad")
+    scales = []
+    real_update = torch.amp.GradScaler.update
+
+    def update(self, new_scale=None):
+        real_update(self, new_scale)
+        scales.append(self.get_scale())
+
+    monkeypatch.setattr(torch.amp.GradScaler, "update", update)
+    run(compose_cfg(["callbacks=none", *FP16_ON_CPU]))
+    m = json.loads((tmp_path / "run" / "metrics.json").read_text())
+    assert m["status"] == "ok" and m["skipped_nonfinite_steps"] == 0
+    assert min(scales) < 2.0**16  # the scaler did skip (and back off) at the poisoned batch
+    assert np.isfinite(m["val"]["val/minFDE_6"])
+
+
+def test_fp16_nonfinite_loss_still_stops_training(compose_cfg, monkeypatch):
+    poisoned = poison_a_scene(monkeypatch, "loss")
+    with pytest.raises(NonFiniteLossError, match="non-finite training loss") as err:
+        run(compose_cfg(["callbacks=none", *FP16_ON_CPU]))
+    assert poisoned["id"] in str(err.value)
+
+
+def test_gradients_nonfinite_below_loss_scale_one_are_the_models_failure(compose_cfg,
+                                                                         monkeypatch):
+    # a scaler already backed off below 1: the gradients overflow unscaled, no scale fixes that
+    poisoned = poison_a_scene(monkeypatch, "grad")
+    scaler = ("scaler:{_target_:torch.amp.GradScaler,device:cpu,init_scale:0.5}")
+    plugins = FP16_ON_CPU[1].replace("device:cpu}", f"device:cpu,{scaler}}}")
+    with pytest.raises(NonFiniteLossError, match="gradients at loss scale 0.5") as err:
+        run(compose_cfg(["callbacks=none", FP16_ON_CPU[0], plugins]))
+    assert poisoned["id"] in str(err.value)
+
+
+def test_nan_validation_metrics_say_the_model_diverged(compose_cfg, tmp_path, monkeypatch,
+                                                       caplog):
+    # weights that have become NaN: every validation prediction is NaN from epoch 1 on
+    real_build_module = mfp.run.build_module
+
+    def build_module(cfg, datamodule, net):
+        module = real_build_module(cfg, datamodule, net)
+        real_forward = module.net.forward
+
+        def forward(batch):
+            out = real_forward(batch)
+            if not module.training and module.current_epoch >= 1:
+                out = {**out, "traj": out["traj"] * float("nan")}
+            return out
+
+        module.net.forward = forward
+        return module
+
+    monkeypatch.setattr(mfp.run, "build_module", build_module)
+    with pytest.raises(ModelDivergedError, match="diverged at epoch 1") as err:
+        # the default callbacks: checkpoints, early stopping, and a plot at the last epoch
+        run(compose_cfg(["trainer.max_epochs=2"]))
+    assert err.value.epoch == 1 and "val/minFDE_6=nan" in str(err.value)
+    m = json.loads((tmp_path / "run" / "metrics.json").read_text())
+    assert m["status"] == "diverged" and "diverged at epoch 1" in m["error"]
+    logged = [r for r in caplog.records if r.name == "mfp.lit" and r.levelname == "ERROR"]
+    assert any("diverged at epoch 1" in r.getMessage() for r in logged)

@@ -10,6 +10,8 @@ the process that launched it.
   ranks run the same number of batches; those repeats are dropped here.
 - `any_rank(flag)`: one all-reduce, so that every rank takes the same branch (skipping a
   non-finite step on one rank alone would leave the others waiting in the gradient all-reduce).
+- `stop_on_sigterm()`: SIGTERM stops every rank promptly, instead of Lightning's handler that
+  deadlocks the ranks by broadcasting from inside a signal handler.
 - `exit_with_parent()`: a rank started by a launcher (Lightning's spawn or subprocess launcher,
   torchrun) dies with it. A rank blocked in a collective never runs a Python signal handler, so
   without this a killed launcher leaves its ranks behind, holding memory until SIGKILL.
@@ -104,6 +106,40 @@ def launched_by_parent(local_rank: int) -> bool:
     multiprocessing child (Lightning's ddp_spawn) or a local rank > 0 (Lightning's ddp
     subprocess launcher, torchrun). Local rank 0 of `strategy=ddp` is the launcher itself."""
     return multiprocessing.parent_process() is not None or int(local_rank) > 0
+
+
+def arm_launched_rank() -> None:
+    """At the start of a process that a subprocess launcher started as local rank > 0 (Lightning's
+    `strategy=ddp`, torchrun): die with the launcher from now on, also while still waiting in
+    the process group's rendezvous for a launcher that is gone."""
+    if int(os.environ.get("LOCAL_RANK", "0") or 0) > 0:
+        exit_with_parent()
+
+
+class Terminated(SystemExit):
+    """SIGTERM (a scheduler's time limit, `kill`) reached a rank of a multi-process run."""
+
+
+def stop_on_sigterm(forward_to: Sequence[int] = ()) -> None:
+    """From now on SIGTERM stops this rank at once: it is passed on to `forward_to` (the ranks
+    this process launched) and raised as `Terminated` in the main thread.
+
+    Replaces Lightning's handler, which broadcasts a flag from inside the handler: on the other
+    ranks that broadcast meets the step's gradient all-reduce and every rank waits forever.
+    A rank waiting in a collective runs the handler once the collective returns, or fails
+    there when the peer it waits for has exited. Call it from the main thread.
+    """
+    def handler(signum, frame) -> None:
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)  # once: the forwarded signals echo back
+        for pid in forward_to:
+            try:
+                os.kill(pid, signal.SIGTERM)
+            except ProcessLookupError:
+                pass
+        log.error("SIGTERM: stopping this rank")
+        raise Terminated(128 + signum)
+
+    signal.signal(signal.SIGTERM, handler)
 
 
 _PR_SET_PDEATHSIG = 1  # linux/prctl.h

@@ -14,7 +14,8 @@ weight as it is; `training_step` never returns None. With a gradient scaler (fp1
 precision) inf/NaN gradients are the scaler's ordinary overflow steps: it skips them and
 lowers the scale, and only a non-finite *loss*, or gradients still non-finite at a loss scale
 below 1, count as the model's failure. A non-finite validation metric while fitting raises
-`ModelDivergedError` naming the epoch.
+`ModelDivergedError` naming the epoch. Ranks that a launcher started die with it, and SIGTERM
+stops every rank at once (`mfp.distributed`).
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ from __future__ import annotations
 import logging
 import math
 import random
+import warnings
 from collections.abc import Sequence
 
 import lightning as L
@@ -38,11 +40,17 @@ from mfp.distributed import (
     gather_objects,
     launched_by_parent,
     note_launcher,
+    stop_on_sigterm,
 )
 from mfp.losses import TrajectoryLoss
 from mfp.metrics.modules import build_metrics
 
 log = logging.getLogger(__name__)
+
+# Lightning's advice to sync epoch-level logs under DDP does not apply here: the metric values are
+# reduced over ranks by torchmetrics before they are logged, and the training losses stay each
+# rank's own (syncing them would add one all-reduce per loss term at every step).
+warnings.filterwarnings("ignore", message=r"It is recommended to use `self.log\('(train|val|test)/")
 
 
 class NonFiniteLossError(RuntimeError):
@@ -161,6 +169,21 @@ class TrajectoryLitModule(L.LightningModule):
         if self.trainer.world_size > 1 and launched_by_parent(self.trainer.local_rank):
             exit_with_parent()
 
+    def _stop_on_sigterm(self) -> None:
+        # each trainer call has just installed Lightning's handlers; under DDP ours replace them
+        if self.trainer.world_size > 1:
+            procs = getattr(self.trainer.strategy.launcher, "procs", None) or []
+            stop_on_sigterm([p.pid for p in procs if p.pid is not None])
+
+    def on_validation_start(self) -> None:  # also the sanity check before training
+        self._stop_on_sigterm()
+
+    def on_test_start(self) -> None:
+        self._stop_on_sigterm()
+
+    def on_predict_start(self) -> None:
+        self._stop_on_sigterm()
+
     def training_step(self, batch: SceneBatch, batch_idx: int) -> torch.Tensor:
         self._batch_ids = list(batch.scene_id)
         out = self.net(batch)
@@ -238,6 +261,7 @@ class TrajectoryLitModule(L.LightningModule):
         self.skipped_steps = int(checkpoint.get("skipped_steps", 0))
 
     def on_train_start(self) -> None:
+        self._stop_on_sigterm()
         # Restored here, not on load: after the sanity check and after the train loader's
         # iterator exists, the two things that happen on resume but not in an uninterrupted run.
         if self._rng_to_restore is not None:

@@ -43,7 +43,7 @@ import torch  # noqa: E402
 from omegaconf import DictConfig, OmegaConf  # noqa: E402
 
 import mfp.config  # noqa: E402,F401  (registers the structured-config schemas)
-from mfp.distributed import gather_predictions, is_global_zero  # noqa: E402
+from mfp.distributed import arm_launched_rank, gather_predictions, is_global_zero  # noqa: E402
 
 log = logging.getLogger("mfp.run")
 CONF_DIR = str(Path(__file__).resolve().parent.parent / "conf")
@@ -204,6 +204,7 @@ def run(cfg: DictConfig) -> float | None:
     then with `status: failed` and the `error`, so a sweep's tables can mark the job.
     """
     started = time.perf_counter()
+    arm_launched_rank()  # a DDP rank this run's launcher started dies with it
     if (cfg.get("runtime") or {}).get("tune_malloc", True):
         from mfp.runtime import tune_malloc
 
@@ -363,6 +364,10 @@ def _predict(trainer, module, datamodule, ckpt, out: Path) -> dict:
     """Global-frame predictions of the predict split, and the data set's submission file."""
     kw = {"ckpt_path": ckpt} if ckpt else {}
     batches = trainer.predict(module, datamodule=datamodule, **kw)
+    if batches is None:  # spawn strategies hand no predictions back to the launching process
+        raise ValueError(f"task=predict cannot collect predictions under "
+                         f"{type(trainer.strategy).__name__} (a spawn strategy); use "
+                         "trainer.strategy=ddp (trainer=ddp, trainer=ddp_cpu) or one device")
     ids = [s for b in batches for s in b["scene_id"]]
     traj = torch.cat([b["traj"] for b in batches]).numpy()
     probs = torch.cat([b["probs"] for b in batches]).numpy()

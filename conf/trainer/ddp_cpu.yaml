@@ -7,3 +7,4 @@ defaults:
 strategy: ddp
 accelerator: cpu
 devices: 2
+num_nodes: 1

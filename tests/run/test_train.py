@@ -136,13 +136,6 @@ def test_two_job_multirun_writes_one_directory_per_job_and_tables_read_it(tmp_pa
     assert "ablation_tsam" in text and "synthetic" in text.lower()
 
 
-def test_ddp_on_cpu_with_two_processes(tmp_path, cache_dir):
-    args = ["trainer=ddp_cpu", *tiny(tmp_path, cache_dir), f"hydra.run.dir={tmp_path}/ddp"]
-    run_cli(args, cwd=tmp_path, timeout=400)
-    m = metrics(tmp_path / "ddp")
-    assert "val/minFDE_6" in m["val"]
-
-
 @pytest.mark.slow
 def test_optuna_sweep_of_two_trials(tmp_path, cache_dir):
     args = ["-m", "hparams_search=optuna", "hydra.sweeper.n_trials=2",

@@ -45,6 +45,8 @@ from mfp.build import CONF_DIR  # noqa: E402
 from mfp.checkpoints import CheckpointMismatchError  # noqa: E402
 from mfp.config import ConfigError, validate  # noqa: E402
 from mfp.data.sources._inputs import InputError  # noqa: E402
+from mfp.distributed import arm_launched_rank, is_global_zero  # noqa: E402
+from mfp.lit import ModelDivergedError  # noqa: E402
 from mfp.record import RunRecord  # noqa: E402
 from mfp.runtime import tune_malloc  # noqa: E402
 from mfp.tasks import TASKS  # noqa: E402
@@ -69,6 +71,7 @@ def run(cfg: DictConfig) -> float | None:
     """Run `cfg.task` and write its metrics.json; returns `cfg.optimized_metric` where the task
     computes it (None otherwise)."""
     started = time.perf_counter()
+    arm_launched_rank()  # a DDP rank this run's launcher started dies with it
     out = output_dir(cfg)
     out.mkdir(parents=True, exist_ok=True)
     task = str(cfg.task)
@@ -83,12 +86,13 @@ def run(cfg: DictConfig) -> float | None:
         TASKS[task](cfg, out, record)
         record.status = "ok"
     except BaseException as err:
-        record.status = "failed"
+        record.status = "diverged" if isinstance(err, ModelDivergedError) else "failed"
         record.error = f"{type(err).__name__}: {err}"
         raise
     finally:
         record.wall_time_s = time.perf_counter() - started
-        record.write(out / "metrics.json")
+        if is_global_zero():  # one writer per run, whatever the number of processes
+            record.write(out / "metrics.json")
     metric = cfg.get("optimized_metric")
     return record.metric(str(metric)) if metric else None
 

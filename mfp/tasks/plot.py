@@ -10,6 +10,7 @@ import torch
 from omegaconf import DictConfig
 
 from mfp.checkpoints import load_weights
+from mfp.distributed import is_global_zero
 from mfp.record import RunRecord
 from mfp.tasks.session import require_checkpoint, session
 
@@ -24,6 +25,8 @@ def run(cfg: DictConfig, out: Path, record: RunRecord) -> None:
     with session(cfg, out, record, stage=None, roles=(role,)) as s:
         require_checkpoint("plot", s)
         record.checkpoint = s.ckpt
+        if not is_global_zero():  # one process draws the figures
+            return
         if s.ckpt is not None:
             load_weights(s.net, s.ckpt)
         ds = s.datamodule.dataset(role)

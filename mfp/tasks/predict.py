@@ -12,11 +12,12 @@ from __future__ import annotations
 import logging
 from pathlib import Path
 
-import numpy as np
 import torch
 from omegaconf import DictConfig
 
+from mfp.config import ConfigError
 from mfp.data import writers
+from mfp.distributed import gather_predictions, is_global_zero
 from mfp.record import RunRecord
 from mfp.tasks.session import require_checkpoint, session
 
@@ -29,34 +30,22 @@ SUBMISSION_FILES = {  # source name -> (writer in mfp.data.writers, file name)
 }
 
 
-def gather(trainer, ids: list, traj: np.ndarray, probs: np.ndarray):
-    """All ranks' predictions on every rank (DDP), each scene once; one rank's own otherwise."""
-    if trainer.world_size <= 1 or not torch.distributed.is_initialized():
-        return ids, traj, probs
-    parts = [None] * trainer.world_size
-    torch.distributed.all_gather_object(parts, (ids, traj, probs))
-    seen, out_ids, out_traj, out_probs = set(), [], [], []
-    for p_ids, p_traj, p_probs in parts:  # a DistributedSampler may repeat scenes to even out
-        for i, sid in enumerate(p_ids):
-            if sid not in seen:
-                seen.add(sid)
-                out_ids.append(sid)
-                out_traj.append(p_traj[i])
-                out_probs.append(p_probs[i])
-    return out_ids, np.stack(out_traj), np.stack(out_probs)
-
-
 def run(cfg: DictConfig, out: Path, record: RunRecord) -> None:
     with session(cfg, out, record, stage="predict", roles=("predict",)) as s:
         require_checkpoint("predict", s)
         record.checkpoint = s.ckpt
         batches = s.trainer.predict(s.module, datamodule=s.datamodule, **s.fit_kwargs())
+        if batches is None:  # spawn strategies hand no predictions back to the launching process
+            raise ConfigError(f"task=predict cannot collect predictions under "
+                              f"{type(s.trainer.strategy).__name__} (a spawn strategy); use "
+                              "trainer.strategy=ddp (trainer=ddp, trainer=ddp_cpu) or one device")
         ids = [sid for b in batches for sid in b["scene_id"]]
         traj = torch.cat([b["traj"] for b in batches]).numpy()
         probs = torch.cat([b["probs"] for b in batches]).numpy()
-        ids, traj, probs = gather(s.trainer, ids, traj, probs)
+        # every rank's predictions, each scene once (evaluation samplers may repeat scenes)
+        ids, traj, probs = gather_predictions(ids, traj, probs)
         record.num_predictions = len(ids)
-        if not s.trainer.is_global_zero:
+        if not is_global_zero():  # rank 0 alone writes the files
             return
         record.predictions = str(writers.write_predictions_npz(out / "predictions.npz", ids,
                                                                traj, probs))

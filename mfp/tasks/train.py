@@ -15,6 +15,7 @@ from pathlib import Path
 
 from omegaconf import DictConfig
 
+from mfp.distributed import is_global_zero
 from mfp.record import RunRecord
 from mfp.tasks.evaluate import validate_and_test
 from mfp.tasks.session import session
@@ -38,8 +39,9 @@ def run(cfg: DictConfig, out: Path, record: RunRecord) -> None:
                 record.best_checkpoint = best
             validate_and_test(s, best, record)
     finally:
-        plot_learning_curves(out, str(cfg.data.get("main_metric") or cfg.get("optimized_metric")),
-                             record)
+        if is_global_zero():
+            plot_learning_curves(out, str(cfg.data.get("main_metric")
+                                          or cfg.get("optimized_metric")), record)
 
 
 def plot_learning_curves(out: Path, main_metric: str, record: RunRecord) -> None:

@@ -38,8 +38,8 @@ def poison_a_scene(monkeypatch, mode: str) -> dict:
     poisoned: dict = {}
     real_build_module = mfp.build.build_module
 
-    def build_module(cfg, datamodule, net):
-        module = real_build_module(cfg, datamodule, net)
+    def build_module(cfg, datamodule, net, **kwargs):
+        module = real_build_module(cfg, datamodule, net, **kwargs)
         poisoned["id"] = datamodule.datasets["train"].arrays["scene_id"][5].decode()
         real_losses = module._losses
 

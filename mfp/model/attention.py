@@ -34,16 +34,22 @@ Open choices resolved:
 - `dense` runs through `F.scaled_dot_product_attention` (fused kernels); the other modes need
   the explicit score matrix.
 
-Speed (issue 7; each is the same function, pinned by the tests above):
-- `build_attention_mask` also builds an additive `-inf` bias once per batch; the explicit modes
-  add it to the scores once (in place) and derive both branches from the result
-  (softmax(-inf) = 0, ReLU(-inf)^2 = 0), instead of masking each branch separately.
-- The scale multiplies the queries `[B, h, L_q, d_k]`, not the larger score map.
+Speed (each is the same function, pinned by the tests and the frozen reference outputs):
+- Masks are built once per batch and shared by every layer of a stack (`build_attention_mask`):
+  the additive `-inf` bias, its per-head copy for the explicit modes and the rows to zero. The
+  explicit modes get the masked, scaled scores from one `torch.baddbmm` (bias + scale * Q K^T)
+  and derive both branches from them (softmax(-inf) = 0, ReLU(-inf)^2 = 0).
+- Projections that read the same tensor are one GEMM (`mfp.model.packed.PackedLinear`):
+  self-attention computes Q, K, V and both halves of the gate's first layer at once;
+  cross-attention (and the last-query-only block) one GEMM per side. The parameters stay the
+  separate `q`, `kv`, `gate_q`, `gate_k` Linears, so checkpoints and gradients are unchanged.
+- Heads are split with one copy per side (`[B, L, parts, h, d_k] -> [parts, B h, L, d_k]`) and
+  merged with one; `dense` hands strided views straight to `F.scaled_dot_product_attention`.
 - The mixes are one `torch.lerp` each: `lerp(SA, DA, G) = G DA + (1 - G) SA`, and for
   `weighted` `lerp(SA, DA, w_1)` (w_1 + w_2 = 1).
 - The gate's `[B, L_q, L_k, H]` hidden tensor is allocated once (ReLU and sigmoid in place).
-- Projections go through `mfp.model.fused.linear`: one oneDNN call with the bias fused in at
-  large eager inference batches, `F.linear` everywhere else.
+- Linear calls go through `mfp.model.fused`: one oneDNN call with the bias fused in at large
+  eager inference batches, `F.linear` everywhere else.
 """
 
 from __future__ import annotations
@@ -56,37 +62,66 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from mfp.model.fused import linear
+from mfp.model.packed import PackedLinear
 
 ATTENTION_MODES: tuple[str, ...] = ("selective", "dense", "sparse", "weighted")
 
 
 class AttentionMask(NamedTuple):
-    """Masks for one attention call, built once per forward and shared by every layer.
+    """Masks for one attention stack, built once per forward and shared by every layer.
 
     allowed: [B, 1, L_q or 1, L_k] bool, True where a query may attend to a key; rows with no
         allowed key are opened to every key (their output is zeroed via `empty`).
-    bias: [B, 1, L_q or 1, L_k] float, 0 where allowed and -inf elsewhere: added to the scores
-        once, it masks the softmax and (through ReLU) the sparse branch alike, and it is the
-        float mask handed to `F.scaled_dot_product_attention` (no bool-to-float conversion per
-        layer).
+    bias: [B, 1, L_q or 1, L_k] float, 0 where allowed and -inf elsewhere: added to the scores,
+        it masks the softmax and (through ReLU) the sparse branch alike, and it is the float
+        mask handed to `F.scaled_dot_product_attention`.
     empty: [B, L_q or 1, 1] bool, True for query rows with no allowed key (the layer output is
-        zeroed there); None when every row is known to have one
-        (`build_attention_mask(nonempty=True)`), so the layers skip that op.
+        zeroed there); None when no row needs zeroing (`build_attention_mask(nonempty=True)`
+        or `zero_empty=False`), so the layers skip that op.
+    head_bias: [B * h, L_q or 1, L_k], `bias` repeated per head in the layout of the explicit
+        modes' batched matmul; None when built without `heads` (the layer then expands
+        `bias` itself).
     rows: `~empty` (None with it), for analysis and tests; no layer reads it.
     """
 
     allowed: Tensor
     bias: Tensor
     empty: Tensor | None
+    head_bias: Tensor | None = None
 
     @property
     def rows(self) -> Tensor | None:
         return None if self.empty is None else ~self.empty
 
+    def last_query(self) -> AttentionMask:
+        """The mask of the last query row alone (`L_q = 1`), as views."""
+        return AttentionMask(
+            allowed=self.allowed[:, :, -1:], bias=self.bias[:, :, -1:],
+            empty=None if self.empty is None else self.empty[:, -1:],
+            head_bias=None if self.head_bias is None else self.head_bias[:, -1:])
+
+
+_CONSTANTS: dict[tuple, Tensor] = {}
+
+
+def lower_triangle(length: int, device: torch.device) -> Tensor:
+    """[length, length] bool, True at [a, b] for b <= a; one tensor per length and device."""
+    if (not isinstance(length, int) or torch.compiler.is_compiling()
+            or torch.compiler.is_exporting() or torch.jit.is_tracing()):
+        return torch.ones(length, length, dtype=torch.bool, device=device).tril()
+    key = ("tril", length, device)
+    tril = _CONSTANTS.get(key)
+    if tril is None:
+        with torch.inference_mode(False):  # usable in and outside inference mode
+            tril = torch.ones(length, length, dtype=torch.bool, device=device).tril()
+        _CONSTANTS[key] = tril
+    return tril
+
 
 def build_attention_mask(key_valid: Tensor, causal: bool = False,
                          dtype: torch.dtype = torch.float32, *,
-                         nonempty: bool = False) -> AttentionMask:
+                         nonempty: bool = False, zero_empty: bool = True,
+                         heads: int | None = None) -> AttentionMask:
     """Key padding (and optionally causal) mask.
 
     Args:
@@ -95,21 +130,33 @@ def build_attention_mask(key_valid: Tensor, causal: bool = False,
         dtype: dtype of the additive `bias`.
         nonempty: the caller guarantees every query row has an allowed key (for example an
             always-valid summary key): the row checks are skipped and `rows` / `empty` are None.
+        zero_empty: zero the output of rows with no allowed key. False where nothing reads those
+            outputs: under a causal mask a row without a key sits at a masked key position, so
+            in a stack whose every layer masks the same keys its state never reaches a valid
+            one. The rows are still opened to every key (finite values, no NaN).
+        heads: also build `head_bias` for attention layers with this many heads.
     """
     b, length = key_valid.shape
     allowed = key_valid.view(b, 1, 1, length)
     if causal:
-        tril = torch.ones(length, length, dtype=torch.bool, device=key_valid.device).tril()
-        allowed = allowed & tril
+        allowed = allowed & lower_triangle(length, key_valid.device)
     empty = None
     if not nonempty:
         no_key = allowed.any(dim=-1, keepdim=True).logical_not()  # [B, 1, L_q or 1, 1]
         allowed = allowed | no_key
-        empty = no_key.view(b, -1, 1)
+        if zero_empty:
+            empty = no_key.view(b, -1, 1)
     bias = torch.where(allowed, 0.0, float("-inf"))
     if bias.dtype != dtype:
         bias = bias.to(dtype)
-    return AttentionMask(allowed=allowed, bias=bias, empty=empty)
+    head_bias = None if heads is None else _per_head(bias, heads)
+    return AttentionMask(allowed=allowed, bias=bias, empty=empty, head_bias=head_bias)
+
+
+def _per_head(bias: Tensor, heads: int) -> Tensor:
+    """[B, 1, L_q, L_k] -> [B * h, L_q, L_k]."""
+    b, _, l_q, l_k = bias.shape
+    return bias.expand(b, heads, l_q, l_k).reshape(b * heads, l_q, l_k)
 
 
 # PyTorch's CPU softmax kernel takes a scalar path when the reduced axis is shorter than one
@@ -138,7 +185,8 @@ class SelectiveAttention(nn.Module):
     """Multi-head attention with a dense / sparse / weighted / selective score map.
 
     forward(query [B, L_q, D], context [B, L_k, D], mask) -> [B, L_q, D]. For self-attention
-    pass the same tensor twice. Inputs are expected already layer-normalised (pre-norm block).
+    pass the same tensor twice (its projections are then one GEMM). Inputs are expected already
+    layer-normalised (pre-norm block).
     """
 
     def __init__(
@@ -164,51 +212,95 @@ class SelectiveAttention(nn.Module):
         self.kv = nn.Linear(dim, 2 * dim)
         self.out = nn.Linear(dim, dim)
         self.attn_drop = nn.Dropout(dropout)
+        query_side, context_side = [self.q], [self.kv]
         if mode == "selective":
             self.gate_q = nn.Linear(dim, gate_hidden)  # W_a and the first-layer bias c
             self.gate_k = nn.Linear(dim, gate_hidden, bias=False)  # W_b
             self.gate_out = nn.Linear(gate_hidden, 1)
             nn.init.zeros_(self.gate_out.weight)
             nn.init.zeros_(self.gate_out.bias)
+            query_side.append(self.gate_q)
+            context_side.append(self.gate_k)
         if mode == "weighted":
             self.mix_logits = nn.Parameter(torch.ones(2))
+        # one GEMM per input tensor: [q | gate_q] from the queries, [k v | gate_k] from the
+        # context, all of [q | k v | gate_q | gate_k] when both are the same tensor
+        self.query_proj = PackedLinear(*query_side)
+        self.context_proj = PackedLinear(*context_side)
+        self.self_proj = PackedLinear(self.q, self.kv, *query_side[1:], *context_side[1:])
 
     def gate(self, query: Tensor, context: Tensor) -> Tensor:
         """G = sigmoid(MLP([s_a ; s_b])) without the concatenation: [B, 1, L_q, L_k]."""
-        b, l_q, _ = query.shape
-        u = linear(query, self.gate_q)  # [B, L_q, H]
-        v = linear(context, self.gate_k)  # [B, L_k, H]
+        return self._gate(linear(query, self.gate_q), linear(context, self.gate_k))
+
+    def _gate(self, u: Tensor, v: Tensor) -> Tensor:
+        """u [B, L_q, H] (W_a s_a + c), v [B, L_k, H] (W_b s_b) -> G [B, 1, L_q, L_k]."""
+        b, l_q, _ = u.shape
         # in place: the [B, L_q, L_k, H] tensor is the gate's only L^2 cost, allocate it once
         hidden = (u.unsqueeze(2) + v.unsqueeze(1)).relu_()
-        return self.gate_out(hidden).sigmoid_().view(b, 1, l_q, context.shape[1])
+        # F.linear, not the fused oneDNN call: with one output column that primitive is slower
+        return F.linear(hidden, self.gate_out.weight, self.gate_out.bias).sigmoid_().view(
+            b, 1, l_q, v.shape[1])
+
+    def _heads(self, query: Tensor, context: Tensor) -> tuple[Tensor, Tensor, Tensor,
+                                                                Tensor | None, Tensor | None]:
+        """Projections split into heads, one copy per input tensor.
+
+        -> q [B h, L_q, d_k], k, v [B h, L_k, d_k], gate halves u [B, L_q, H], v [B, L_k, H]
+        (None without a gate). For `dense` q, k, v are strided views [B, h, L, d_k] instead.
+        """
+        b, l_q, _ = query.shape
+        l_k = context.shape[1]
+        h, d, dim = self.heads, self.head_dim, self.dim
+        dense = self.mode == "dense"
+        gate_u = gate_v = None
+        if context is query:
+            proj = self.self_proj(query)  # [B, L, 3D (+ 2H)]: q | k v | gate_q | gate_k
+            qkv = proj[..., : 3 * dim].unflatten(-1, (3, h, d)).permute(2, 0, 3, 1, 4)
+            q, k, v = (qkv if dense else qkv.reshape(3, b * h, l_q, d)).unbind(0)
+            if self.mode == "selective":
+                gate_u, gate_v = proj[..., 3 * dim:].chunk(2, dim=-1)
+        else:
+            proj_q = self.query_proj(query)  # [B, L_q, D (+ H)]: q | gate_q
+            proj_c = self.context_proj(context)  # [B, L_k, 2D (+ H)]: k v | gate_k
+            q = proj_q[..., :dim].unflatten(-1, (h, d)).transpose(1, 2)
+            kv = proj_c[..., : 2 * dim].unflatten(-1, (2, h, d)).permute(2, 0, 3, 1, 4)
+            if not dense:
+                q, kv = q.reshape(b * h, l_q, d), kv.reshape(2, b * h, l_k, d)
+            k, v = kv.unbind(0)
+            if self.mode == "selective":
+                gate_u, gate_v = proj_q[..., dim:], proj_c[..., 2 * dim:]
+        return q, k, v, gate_u, gate_v
 
     def forward(self, query: Tensor, context: Tensor, mask: AttentionMask) -> Tensor:
         b, l_q, _ = query.shape
         l_k = context.shape[1]
+        h, d = self.heads, self.head_dim
         dropout = self.dropout if self.training else 0.0
-        q = linear(query, self.q).view(b, l_q, self.heads, self.head_dim).transpose(1, 2)
-        k, v = linear(context, self.kv).view(b, l_k, 2, self.heads, self.head_dim).permute(
-            2, 0, 3, 1, 4).unbind(0)
+        q, k, v, gate_u, gate_v = self._heads(query, context)
         if self.mode == "dense":
+            # strided head views; the fused kernel reads them in place
             out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask.bias,
                                                  dropout_p=dropout, scale=self.scale)
-        else:
-            # scale the queries ([B, h, L_q, d_k]), not the larger score map; the -inf bias masks
-            # both branches: softmax gives 0 and ReLU(-inf)^2 = 0
-            scores = torch.matmul(q * self.scale, k.transpose(-1, -2)).add_(mask.bias)
-            attn = torch.relu(scores).square()  # [B, h, L_q, L_k]; ReLU keeps its output
-            if self.mode == "weighted":
-                # w_1 dense + w_2 sparse with w_1 + w_2 = 1
-                attn = attn.lerp_(softmax_lastdim(scores), self.mix_logits.softmax(dim=0)[0])
-            elif self.mode == "selective":
-                attn = attn.lerp_(softmax_lastdim(scores), self.gate(query, context))
-            if dropout > 0.0:
-                attn = self.attn_drop(attn)
-            out = torch.matmul(attn, v)
+            return self._merge(out.transpose(1, 2), mask)
+        head_bias = mask.head_bias if mask.head_bias is not None else _per_head(mask.bias, h)
+        # bias + scale * Q K^T in one call; the -inf bias masks both branches: softmax gives 0
+        # and ReLU(-inf)^2 = 0
+        scores = torch.baddbmm(head_bias, q, k.transpose(1, 2), alpha=self.scale).view(
+            b, h, l_q, l_k)
+        attn = torch.relu(scores)  # ReLU keeps its output for autograd
+        attn = attn.square() if torch.is_grad_enabled() else attn.square_()
+        if self.mode == "weighted":  # w_1 dense + w_2 sparse with w_1 + w_2 = 1
+            attn = attn.lerp_(softmax_lastdim(scores), self.mix_logits.softmax(dim=0)[0])
+        elif self.mode == "selective":
+            attn = attn.lerp_(softmax_lastdim(scores), self._gate(gate_u, gate_v))
+        if dropout > 0.0:
+            attn = self.attn_drop(attn)
+        out = torch.bmm(attn.view(b * h, l_q, l_k), v).view(b, h, l_q, d).transpose(1, 2)
         return self._merge(out, mask)
 
     def _merge(self, heads: Tensor, mask: AttentionMask) -> Tensor:
-        """[B, h, L_q, d_k] -> output projection [B, L_q, D], rows without a key zeroed."""
-        b, _, l_q, _ = heads.shape
-        out = linear(heads.transpose(1, 2).reshape(b, l_q, self.dim), self.out)
+        """[B, L_q, h, d_k] -> output projection [B, L_q, D], rows without a key zeroed."""
+        b, l_q = heads.shape[:2]
+        out = linear(heads.reshape(b, l_q, self.dim), self.out)
         return out if mask.empty is None else out.masked_fill(mask.empty, 0.0)

@@ -8,6 +8,9 @@ Open choices resolved:
 - Positions are regressed directly in the target-centric frame (as HiVT does), not as
   integrated velocities, so the velocity head is a separate, auxiliary prediction.
 - Scores are unnormalised logits; softmax belongs to the loss and the metrics.
+
+Speed: the three first layers read the same input and run as one GEMM, the three second layers
+as one block-diagonal GEMM (`mfp.model.packed.PackedLinear`); the MLPs keep their parameters.
 """
 
 from __future__ import annotations
@@ -15,6 +18,7 @@ from __future__ import annotations
 from torch import Tensor, nn
 
 from mfp.model.layers import MLP
+from mfp.model.packed import PackedLinear
 
 
 class MultimodalHead(nn.Module):
@@ -26,11 +30,15 @@ class MultimodalHead(nn.Module):
         self.traj = MLP(dim, dim, 2 * t_f)
         self.vel = MLP(dim, dim, 2 * t_f)
         self.score = MLP(dim, dim, 1)
+        mlps = (self.traj, self.vel, self.score)
+        self.hidden = PackedLinear(*(mlp[0] for mlp in mlps))
+        self.outputs = PackedLinear(*(mlp[2] for mlp in mlps), block_diagonal=True)
 
     def forward(self, modes: Tensor) -> dict[str, Tensor]:
         b, k, _ = modes.shape
+        traj, vel, score = self.outputs.split(self.outputs(self.hidden(modes, "relu")))
         return {
-            "traj": self.traj(modes).view(b, k, self.t_f, 2),
-            "vel": self.vel(modes).view(b, k, self.t_f, 2),
-            "logits": self.score(modes).squeeze(-1),
+            "traj": traj.reshape(b, k, self.t_f, 2),
+            "vel": vel.reshape(b, k, self.t_f, 2),
+            "logits": score.squeeze(-1),
         }

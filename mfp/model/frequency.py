@@ -29,15 +29,17 @@ Open choices resolved (method.md section 1):
   attenuation is kept; the next layers absorb the scale).
 - The gate is a single Linear(F, N), as the paper writes (the reference uses a 2-layer MLP);
   one gate vector per agent, shared across channels and bins.
-- rFFT and irFFT(n = T_h) are applied as exact real DFT matrices (float buffers): T_h is at most
-  a few dozen steps, where a matmul is faster than an FFT call, and the graph stays plain
-  matmuls for export. Tests check them against `torch.fft.rfft` / `torch.fft.irfft`.
+- rFFT and irFFT(n = T_h) are applied as exact real DFT matrices: T_h is at most a few dozen
+  steps, where a matmul is faster than an FFT call, and the graph stays plain matmuls for
+  export. Tests check them against `torch.fft.rfft` / `torch.fft.irfft`.
 - `|X|` uses `sqrt(re^2 + im^2 + 1e-12)` so the gradient stays finite at the (zero) DC bin.
 
-Speed (issue 7): the forward never normalises. sigma cancels in the output, the DC bin carries
-mu through the transform pair, and the gate's normalised magnitudes come from the raw spectrum
-with Parseval's sigma^2 (`expert_gates`): the same function without four passes over
-`[B', T_h, C]` (0.62x the filter's time at batch 32; tests pin it to the definition above).
+Speed: the forward never normalises. sigma cancels in the output, the DC bin carries mu
+through the transform pair, and the gate's normalised magnitudes come from the raw spectrum with
+Parseval's sigma^2 (`expert_gates`). The masks partition the bins, so for given gates the whole
+filter is one [T_h, T_h] matrix per agent, `P_dc + sum_i W_i P_i` (one addmm from the
+precomputed band projections), applied with one batched matmul: the same function (tests pin it
+to the definition above) without the inverse transform's [B', 2F, C] spectrum.
 """
 
 from __future__ import annotations
@@ -58,11 +60,11 @@ def fill_unobserved(hist: Tensor, hist_mask: Tensor) -> Tensor:
     """
     t = hist.shape[-2]
     steps = torch.arange(t, device=hist.device)
-    earlier = torch.ones(t, t, dtype=torch.bool, device=hist.device).tril()  # [t, s]: s <= t
-    candidates = torch.where(hist_mask.unsqueeze(-2) & earlier, steps, -1)  # [..., T, T]
-    last_seen = candidates.amax(dim=-1)  # [..., T], -1 before the first observation
+    # last observed step at or before each step, -1 before the first observation
+    last_seen = torch.where(hist_mask, steps, -1).cummax(dim=-1).values  # [..., T]
     first_seen = hist_mask.to(torch.uint8).argmax(dim=-1, keepdim=True)  # [..., 1]
-    source = torch.where(last_seen >= 0, last_seen, first_seen)
+    # last_seen >= first_seen wherever it is defined, so the maximum picks the fill source
+    source = torch.maximum(last_seen, first_seen)
     return hist.gather(-2, source.unsqueeze(-1).expand(hist.shape))
 
 
@@ -85,6 +87,12 @@ def dft_matrices(length: int) -> tuple[Tensor, Tensor]:
 
     Returns forward [2F, T] (X = forward @ x) and inverse [T, 2F] (x = inverse @ X).
     """
+    forward, inverse = dft_matrices_f64(length)
+    return forward.float(), inverse.float()
+
+
+def dft_matrices_f64(length: int) -> tuple[Tensor, Tensor]:
+    """`dft_matrices` in float64 (for products of them built once)."""
     bins = length // 2 + 1
     f = torch.arange(bins, dtype=torch.float64)[:, None]
     t = torch.arange(length, dtype=torch.float64)[None, :]
@@ -96,7 +104,7 @@ def dft_matrices(length: int) -> tuple[Tensor, Tensor]:
     if length % 2 == 0:
         weight[-1] = 1.0
     inverse = torch.cat([weight * angle.cos(), -weight * angle.sin()], dim=0).T / length
-    return forward.float(), inverse.float()
+    return forward, inverse
 
 
 def uniform_bands(bins: int, num_experts: int) -> Tensor:
@@ -123,14 +131,12 @@ class MoEFrequencyFilter(nn.Module):
         self.seq_len = seq_len
         self.bins = seq_len // 2 + 1
         self.eps = eps
-        forward, inverse = dft_matrices(seq_len)
         bands = uniform_bands(self.bins, num_experts)
         dc = torch.zeros(self.bins)
         dc[0] = 1.0
-        self.register_buffer("dft", forward, persistent=False)
-        self.register_buffer("idft", inverse, persistent=False)
+        forward, inverse = dft_matrices_f64(seq_len)
+        self.register_buffer("dft", forward.float(), persistent=False)
         self.register_buffer("bands", bands, persistent=False)
-        self.register_buffer("dc", dc, persistent=False)
         # Parseval weights of the non-DC bins (w_f / T^2), and the non-DC indicator [F, 1]
         weight = torch.full((self.bins,), 2.0)
         weight[0] = 0.0
@@ -140,6 +146,17 @@ class MoEFrequencyFilter(nn.Module):
         self.register_buffer("ac", (1.0 - dc).unsqueeze(-1), persistent=False)
         self.num_experts = bands.shape[0]
         self.gate = nn.Linear(self.bins, self.num_experts)
+
+        # For given gates the filter is linear in E: out = (P_dc + sum_i W_i P_i) E, with the
+        # [T, T] band projections P_i = irFFT diag(M_i) rFFT and P_dc the mean over time (the DC
+        # bin), composed once in float64.
+        def projection(mask: Tensor) -> Tensor:
+            gain = torch.cat([mask, mask]).double().unsqueeze(-1)  # [2F, 1], real and imaginary
+            return (inverse @ (gain * forward)).flatten().float()
+
+        self.register_buffer("band_projections", torch.stack([projection(m) for m in bands]),
+                             persistent=False)  # [N, T * T]
+        self.register_buffer("mean_projection", projection(dc), persistent=False)  # [T * T]
 
     def expert_gates(self, spectrum: Tensor) -> Tensor:
         """softmax(Linear(mean_c |X|)) with X the spectrum of the instance-normalised series,
@@ -157,11 +174,10 @@ class MoEFrequencyFilter(nn.Module):
     def forward(self, e: Tensor, gates: Tensor | None = None) -> Tensor:
         # Same function as mu + sigma * irFFT(Y) on the normalised series (module docstring),
         # computed without normalising: the mixture is linear, so sigma cancels, and the DC bin
-        # (gain 1, no band covers it) carries mu through the transform pair unchanged.
-        spectrum = self.dft @ e  # [B', 2F, C]
+        # (gain 1, no band covers it) carries mu through the transform pair unchanged. Masks
+        # partition the bins, so the mixture is one [T, T] matrix per agent.
         if gates is None:
-            gates = self.expert_gates(spectrum)
-        # Masks partition the bins, so the expert mixture is one gain per bin.
-        gain = gates @ self.bands + self.dc  # [B', F]
-        gain = torch.cat([gain, gain], dim=-1).unsqueeze(-1)  # [B', 2F, 1]
-        return self.idft @ (spectrum * gain)
+            gates = self.expert_gates(self.dft @ e)  # spectrum [B', 2F, C]
+        t = self.seq_len
+        mixing = torch.addmm(self.mean_projection, gates, self.band_projections)  # [B', T*T]
+        return torch.bmm(mixing.view(-1, t, t), e)

@@ -61,9 +61,14 @@ def fused_active(x: Tensor) -> bool:
 
 def linear(x: Tensor, layer: nn.Linear, activation: str = "none") -> Tensor:
     """activation(layer(x)): x [..., in] -> [..., out]."""
-    if fused_active(x) and layer.weight.dtype == torch.float32:
+    return affine(x, layer.weight, layer.bias, activation)
+
+
+def affine(x: Tensor, weight: Tensor, bias: Tensor | None, activation: str = "none") -> Tensor:
+    """activation(x W^T + b): x [..., in], weight [out, in], bias [out] or None -> [..., out]."""
+    if fused_active(x) and weight.dtype == torch.float32:
         attr, algorithm = _POST_OPS[activation]
-        return _primitive(x, layer.weight, layer.bias, attr, [], algorithm)
-    y = F.linear(x, layer.weight, layer.bias)
+        return _primitive(x, weight, bias, attr, [], algorithm)
+    y = F.linear(x, weight, bias)
     act = ACTIVATIONS[activation]
     return y if act is None else act(y)

@@ -40,7 +40,7 @@ import torch
 from torch import Tensor, nn
 
 from mfp.data.batch import SceneBatch
-from mfp.model.attention import ATTENTION_MODES
+from mfp.model.attention import ATTENTION_MODES, build_attention_mask
 from mfp.model.baselines import recent_velocity
 from mfp.model.decoder import MultimodalHead
 from mfp.model.frequency import HistoryEmbedding, MoEFrequencyFilter
@@ -95,6 +95,7 @@ class MFPNet(nn.Module):
         if min(t_h, t_f, num_modes) < 1:
             raise ValueError(f"t_h ({t_h}), t_f ({t_f}) and num_modes ({num_modes}) must be >= 1")
         self.t_h, self.t_f, self.num_modes, self.in_features = t_h, t_f, num_modes, in_features
+        self.heads = heads
         shared = dict(ffn_mult=ffn_mult, gate_hidden=gate_hidden, dropout=dropout)
         self.embed = HistoryEmbedding(in_features, hidden)
         self.filter = MoEFrequencyFilter(t_h, experts) if filter == "moe" else nn.Identity()
@@ -123,13 +124,15 @@ class MFPNet(nn.Module):
         nodes = self.temporal(e, steps_valid).view(b, a, -1)
         nodes = nodes + self.type_embed(batch.agent_type)
         nodes.select(1, 0).add_(self.target_embed)  # the target flag (agent 0 only)
-        nodes = self.social(nodes, agent_mask)
-        out = self.head(self.modes(nodes, agent_mask, anchor=nodes[:, 0]))
+        # one padding mask for both spatial stacks (same keys, same heads)
+        mask = build_attention_mask(agent_mask, heads=self.heads)
+        nodes = self.social(nodes, agent_mask, mask)
+        out = self.head(self.modes(nodes, agent_mask, anchor=nodes[:, 0], mask=mask))
         if self.cv_anchor:
             # The head regresses offsets from the target's constant-velocity extrapolation (mean
             # velocity of its last cv_window observed steps), so training starts from the
             # kinematic floor instead of from zero; cv_anchor=False regresses positions directly.
-            v = recent_velocity(hist, hist_mask, self.cv_window)  # [B, 2]
-            out["traj"] = out["traj"] + self.horizon.view(1, 1, -1, 1) * v.view(b, 1, 1, 2)
-            out["vel"] = out["vel"] + v.view(b, 1, 1, 2)
+            v = recent_velocity(hist, hist_mask, self.cv_window).view(b, 1, 1, 2)
+            out["traj"] = torch.addcmul(out["traj"], self.horizon.view(1, 1, -1, 1), v)
+            out["vel"] = out["vel"] + v
         return out

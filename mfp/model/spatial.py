@@ -18,6 +18,9 @@ Open choices resolved:
 - The selective gate pairs query and key features, R[m, j] = [q_m ; n_j], decomposed as in
   `SelectiveAttention`. No mode-to-mode self-attention (the paper describes none).
 - A final LayerNorm closes both stacks.
+
+Both stacks mask the same keys (agent padding), so `MFPNet` builds that mask once per batch and
+hands it to both (its rows broadcast over any number of queries).
 """
 
 from __future__ import annotations
@@ -25,8 +28,12 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-from mfp.model.attention import build_attention_mask
+from mfp.model.attention import AttentionMask, build_attention_mask
 from mfp.model.layers import AttentionBlock
+
+
+def _heads(blocks: nn.ModuleList) -> int | None:
+    return blocks[0].attn.heads if len(blocks) else None
 
 
 class SocialEncoder(nn.Module):
@@ -51,8 +58,11 @@ class SocialEncoder(nn.Module):
         )
         self.norm = nn.LayerNorm(dim)
 
-    def forward(self, nodes: Tensor, agent_mask: Tensor) -> Tensor:
-        mask = build_attention_mask(agent_mask)
+    def forward(self, nodes: Tensor, agent_mask: Tensor,
+                mask: AttentionMask | None = None) -> Tensor:
+        """`mask`: `build_attention_mask(agent_mask)`, when the caller shares one."""
+        if mask is None:
+            mask = build_attention_mask(agent_mask, heads=_heads(self.blocks))
         for block in self.blocks:
             nodes = block(nodes, mask)
         return self.norm(nodes)
@@ -82,8 +92,11 @@ class ModeQueryDecoder(nn.Module):
         )
         self.norm = nn.LayerNorm(dim)
 
-    def forward(self, nodes: Tensor, agent_mask: Tensor, anchor: Tensor) -> Tensor:
-        mask = build_attention_mask(agent_mask)
+    def forward(self, nodes: Tensor, agent_mask: Tensor, anchor: Tensor,
+                mask: AttentionMask | None = None) -> Tensor:
+        """`mask`: `build_attention_mask(agent_mask)`, when the caller shares one."""
+        if mask is None:
+            mask = build_attention_mask(agent_mask, heads=_heads(self.blocks))
         q = self.queries + anchor.unsqueeze(1)
         for block in self.blocks:
             q = block(q, mask, context=nodes)

@@ -23,16 +23,17 @@ Open choices resolved:
 Speed: `forward` reads only the summary token, so the last block of each branch is run for
 that one query (keys and values from every token; `AttentionBlock(last_only=True)`), which is
 exactly the last row of the full block at 1 / L of its query-side cost (attention rows, gate,
-output projection, FFN). `encode` keeps the full stack for analysis; tests check
-`forward == encode[:, -1]`.
+output projection, FFN). One causal mask per branch serves every block (the last one reads its
+last row). `encode` keeps the full stack for analysis; tests check `forward == encode[:, -1]`.
 """
 
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
-from mfp.model.attention import build_attention_mask
+from mfp.model.attention import AttentionMask, build_attention_mask
 from mfp.model.layers import MLP, AttentionBlock
 from mfp.model.trend import TrendPatcher
 
@@ -69,26 +70,31 @@ class TemporalBranch(nn.Module):
     def _inputs(self, tokens: Tensor, valid: Tensor) -> tuple[Tensor, Tensor]:
         n = tokens.shape[0]
         x = torch.cat([tokens + self.pos, self.summary.expand(n, 1, -1)], dim=1)
-        return x, torch.cat([valid, valid.new_ones(n, 1)], dim=1)
+        return x, F.pad(valid, (0, 1), value=True)  # the summary key is always valid
+
+    def _mask(self, key_valid: Tensor, zero_empty: bool) -> AttentionMask:
+        heads = self.blocks[0].attn.heads if len(self.blocks) else None
+        return build_attention_mask(key_valid, causal=True, zero_empty=zero_empty, heads=heads)
 
     def encode(self, tokens: Tensor, valid: Tensor) -> Tensor:
         x, key_valid = self._inputs(tokens, valid)
-        mask = build_attention_mask(key_valid, causal=True)
+        mask = self._mask(key_valid, zero_empty=True)
         for block in self.blocks:
             x = block(x, mask)
         return self.norm(x)
 
     def forward(self, tokens: Tensor, valid: Tensor) -> Tensor:
-        # Equal to encode(...)[:, -1]: the last block only updates the summary token (the only
-        # state read afterwards); its causal row sees every valid key, a plain padding mask.
+        # Equal to encode(...)[:, -1]. Rows without a key (steps before the first observation)
+        # are left unzeroed: they sit at masked key positions, so no layer reads them. The last
+        # block only updates the summary token (the only state read afterwards); its causal row
+        # sees every valid key and is never empty.
         x, key_valid = self._inputs(tokens, valid)
         if len(self.blocks) == 0:
             return self.norm(x[:, -1])
-        mask = build_attention_mask(key_valid, causal=True)
+        mask = self._mask(key_valid, zero_empty=False)
         for block in self.blocks[:-1]:
             x = block(x, mask)
-        # the summary key is always valid, so that row is never empty (no row checks needed)
-        x = self.blocks[-1](x, build_attention_mask(key_valid, nonempty=True), last_only=True)
+        x = self.blocks[-1](x, mask.last_query(), last_only=True)
         return self.norm(x[:, 0])
 
 

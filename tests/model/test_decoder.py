@@ -24,3 +24,24 @@ def test_modes_are_decoded_independently() -> None:
             else (a[key] - b[key]).abs()
         assert (moved[:, 2] > 0).all()
         assert torch.equal(moved[:, [0, 1, 3, 4]], torch.zeros(2, 4))
+
+
+def test_packed_head_equals_the_three_mlps() -> None:
+    """One GEMM for the three first layers and one block-diagonal GEMM for the second layers
+    give each MLP's own output, in inference and in training (gradients per MLP)."""
+    head = MultimodalHead(16, 12)
+    modes = torch.randn(2, 5, 16)
+    with torch.inference_mode():
+        out = head(modes)
+    with torch.no_grad():
+        torch.testing.assert_close(out["traj"], head.traj(modes).view(2, 5, 12, 2))
+        torch.testing.assert_close(out["vel"], head.vel(modes).view(2, 5, 12, 2))
+        torch.testing.assert_close(out["logits"], head.score(modes).squeeze(-1))
+    out = head(modes)
+    (out["traj"].square().sum() + out["vel"].sum() + out["logits"].exp().sum()).backward()
+    packed = [p.grad.clone() for p in head.parameters()]
+    head.zero_grad()
+    (head.traj(modes).square().sum() + head.vel(modes).sum()
+     + head.score(modes).exp().sum()).backward()
+    for got, want in zip(packed, (p.grad for p in head.parameters()), strict=True):
+        torch.testing.assert_close(got, want, atol=1e-6, rtol=1e-5)

@@ -124,3 +124,18 @@ def test_unobserved_values_never_reach_the_embedding() -> None:
     mask[:, -1] = True
     garbage = torch.where(mask[..., None], hist, torch.randn_like(hist) * 100)
     torch.testing.assert_close(embed(hist, mask), embed(garbage, mask))
+
+
+@pytest.mark.parametrize("t", [20, 9, 5])
+def test_mixing_matrix_equals_gated_spectrum_through_torch_fft(t: int) -> None:
+    """Arbitrary per-agent gates: the one [T, T] matrix per agent is mu + irFFT(sum_i W_i M_i X)
+    of the normalised series, times sigma (the definition, through torch.fft)."""
+    filt = MoEFrequencyFilter(t, num_experts=3)
+    x = _series(4, t, 6)
+    gates = torch.rand(4, filt.num_experts).softmax(-1)
+    mu = x.mean(1, keepdim=True)
+    sigma = (x.var(1, keepdim=True, correction=0) + filt.eps).sqrt()
+    spec = torch.fft.rfft((x - mu) / sigma, dim=1)  # [B', F, C]
+    gain = (gates @ filt.bands).unsqueeze(-1)  # [B', F, 1]
+    expected = mu + sigma * torch.fft.irfft(spec * gain, n=t, dim=1)
+    torch.testing.assert_close(filt(x, gates), expected, atol=1e-5, rtol=1e-5)

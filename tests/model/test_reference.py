@@ -83,3 +83,21 @@ def test_training_gradients_match_frozen_reference(name: str) -> None:
     assert list(params) == case["grad_names"]
     got = torch.cat([params[n].grad.reshape(-1) for n in case["grad_names"]])
     torch.testing.assert_close(got, case["grads_flat"], atol=1e-5, rtol=1e-4)
+
+
+@pytest.mark.parametrize("name", sorted(REFERENCE))
+def test_each_scene_alone_matches_its_row_of_the_batch(name: str) -> None:
+    """Batch 1 (the latency case) through the same packed / shared-mask paths: each reference
+    scene alone gives its frozen row (its padding agents and unobserved steps included)."""
+    case = REFERENCE[name]
+    net = MFPNet(**case["kwargs"])
+    net.load_state_dict(_state_dict(case), strict=True)
+    net.eval()
+    inputs = case["inputs"]
+    for i in range(inputs["hist"].shape[0]):
+        one = {k: v[i : i + 1] for k, v in inputs.items()}
+        with torch.inference_mode():
+            out = net(_batch(one))
+        for key, want in case["outputs"].items():
+            torch.testing.assert_close(out[key], want[i : i + 1], atol=1e-5, rtol=1e-5,
+                                       msg=f"{name}: scene {i} {key}")

@@ -14,11 +14,12 @@ initialisation so every branch computes something).
 
 Reported:
 - aten operators per eager inference forward (counted below autograd with a TorchDispatchMode;
-  "compute" leaves out views, reshapes that do not copy included), batch 1 and 32;
+  "compute" leaves out the ops that only re-describe memory), batch 1 and 32;
 - inference latency (inference_mode, eval; wall clock, or with one thread the thread's CPU
-  time, `--clock cpu`, which waiting for a busy machine's cores does not inflate): per round, the old and the new network alternate
-  (order swapped every round), each timed over `--iters` forwards after a warm-up; medians per
-  round, then the median over rounds of each and of the per-round ratio new / old;
+  time, `--clock cpu`, which waiting for a busy machine's cores does not inflate): after a
+  warm-up, `--iters` pairs of calls per round, old and new back to back (order swapped every
+  pair); per round the median of each and of the paired ratios new / old, then the median
+  over rounds;
 - with `--train`: one forward + backward at `--train-batch` (train mode, dropout on) the same
   way, and the bytes autograd saves for backward in one step (saved_tensors_hooks).
 The machine's load (`os.getloadavg`) is printed before and after: on a shared machine only the
@@ -143,32 +144,33 @@ def count_ops(net, batch: SceneBatch) -> tuple[int, int]:
 CLOCKS = {"wall": time.perf_counter, "cpu": time.thread_time}
 
 
-def time_calls(fn, iters: int, warmup: int, clock=time.perf_counter) -> float:
-    for _ in range(warmup):
-        fn()
-    times = []
-    for _ in range(iters):
-        start = clock()
-        fn()
-        times.append(clock() - start)
-    return statistics.median(times) * 1e3
-
-
 def side_by_side(calls: dict, rounds: int, iters: int, warmup: int, clock) -> dict:
-    """{name: fn} -> per name the round medians (ms), names alternating in order each round."""
-    names = list(calls)
-    out: dict = {n: [] for n in names}
-    for r in range(rounds):
-        for n in (names if r % 2 == 0 else names[::-1]):
-            out[n].append(time_calls(calls[n], iters, warmup, clock))
+    """{"old": fn, "new": fn} -> per round the median ms of each and the median of the paired
+    ratios new / old, the two calls of a pair back to back (order swapped every call), so
+    both see the same state of a busy machine."""
+    for fn in calls.values():
+        for _ in range(warmup):
+            fn()
+    out: dict = {"old": [], "new": [], "ratio": []}
+    for _ in range(rounds):
+        ms: dict = {"old": [], "new": []}
+        for i in range(iters):
+            for name in (("old", "new") if i % 2 == 0 else ("new", "old")):
+                start = clock()
+                calls[name]()
+                ms[name].append((clock() - start) * 1e3)
+        out["old"].append(statistics.median(ms["old"]))
+        out["new"].append(statistics.median(ms["new"]))
+        out["ratio"].append(statistics.median(n / o for n, o in zip(ms["new"], ms["old"],
+                                                                  strict=True)))
     return out
 
 
 def report(label: str, ms: dict) -> None:
-    old, new = ms["old"], ms["new"]
-    ratios = [n / o for n, o in zip(new, old, strict=True)]
-    print(f"{label}: old {statistics.median(old):.2f} ms, new {statistics.median(new):.2f} ms, "
-          f"new/old {statistics.median(ratios):.3f} (rounds {', '.join(f'{x:.3f}' for x in ratios)})")
+    print(f"{label}: old {statistics.median(ms['old']):.2f} ms, new "
+          f"{statistics.median(ms['new']):.2f} ms, paired new/old "
+          f"{statistics.median(ms['ratio']):.3f} (rounds "
+          f"{', '.join(f'{x:.3f}' for x in ms['ratio'])})")
 
 
 def training_step(net, batch: SceneBatch):

@@ -263,13 +263,14 @@ class SelectiveAttention(nn.Module):
         else:
             proj_q = self.query_proj(query)  # [B, L_q, D (+ H)]: q | gate_q
             proj_c = self.context_proj(context)  # [B, L_k, 2D (+ H)]: k v | gate_k
-            q = proj_q[..., :dim].unflatten(-1, (h, d)).transpose(1, 2)
-            kv = proj_c[..., : 2 * dim].unflatten(-1, (2, h, d)).permute(2, 0, 3, 1, 4)
+            if self.mode == "selective":
+                gate_u, gate_v = proj_q[..., dim:], proj_c[..., 2 * dim:]
+                proj_q, proj_c = proj_q[..., :dim], proj_c[..., : 2 * dim]
+            q = proj_q.unflatten(-1, (h, d)).transpose(1, 2)
+            kv = proj_c.unflatten(-1, (2, h, d)).permute(2, 0, 3, 1, 4)
             if not dense:
                 q, kv = q.reshape(b * h, l_q, d), kv.reshape(2, b * h, l_k, d)
             k, v = kv.unbind(0)
-            if self.mode == "selective":
-                gate_u, gate_v = proj_q[..., dim:], proj_c[..., 2 * dim:]
         return q, k, v, gate_u, gate_v
 
     def forward(self, query: Tensor, context: Tensor, mask: AttentionMask) -> Tensor:

@@ -49,6 +49,7 @@ import math
 import torch
 from torch import Tensor, nn
 
+from mfp.model.attention import lower_triangle
 from mfp.model.layers import MLP
 
 
@@ -60,8 +61,10 @@ def fill_unobserved(hist: Tensor, hist_mask: Tensor) -> Tensor:
     """
     t = hist.shape[-2]
     steps = torch.arange(t, device=hist.device)
-    # last observed step at or before each step, -1 before the first observation
-    last_seen = torch.where(hist_mask, steps, -1).cummax(dim=-1).values  # [..., T]
+    earlier = lower_triangle(t, hist.device)  # [t, s]: s <= t
+    # last observed step at or before each step, -1 before the first observation (a masked
+    # max rather than cummax, which ONNX has no operator for)
+    last_seen = torch.where(hist_mask.unsqueeze(-2) & earlier, steps, -1).amax(dim=-1)
     first_seen = hist_mask.to(torch.uint8).argmax(dim=-1, keepdim=True)  # [..., 1]
     # last_seen >= first_seen wherever it is defined, so the maximum picks the fill source
     source = torch.maximum(last_seen, first_seen)

@@ -15,7 +15,8 @@ built from them:
 - otherwise (eval / inference) once, and reused while every parameter keeps its storage and
   version counter: an optimiser step, `load_state_dict`, `nn.init.*` or `.to(...)` bumps one of
   them and the next call rebuilds. (Writes through `param.data` bypass version counters; they
-  need `refresh()`.)
+  need `refresh()`. Parameters created inside inference mode have no version counter: they are
+  stacked afresh on every call.)
 """
 
 from __future__ import annotations
@@ -75,11 +76,16 @@ class PackedLinear:
         """Forget the stacked inference copy (rebuilt by the next call)."""
         self._key = self._packed = None
 
-    def packed(self) -> tuple[Tensor, Tensor]:
+    def packed(self) -> tuple[Tensor, Tensor | None]:
         """The stacked (weight [sum out, in], bias [sum out])."""
+        if len(self.layers) == 1 and not self.block_diagonal:  # nothing to stack
+            return self.layers[0].weight, self.layers[0].bias
         if _recording_graph():
             return self._pack()
-        key = tuple((t.data_ptr(), t._version) for t in self._tensors())
+        try:
+            key = tuple((t.data_ptr(), t._version) for t in self._tensors())
+        except RuntimeError:  # parameters made in inference mode keep no version counter
+            return self._pack()
         if key != self._key or self._packed is None:
             # a normal (not an inference-mode) tensor, so it may be read outside inference mode
             with torch.inference_mode(False), torch.no_grad():

@@ -112,3 +112,14 @@ def test_packing_adds_no_state() -> None:
     assert not any("proj" in n or "packed" in n for n in names)
     assert {"temporal.points.blocks.0.attn.q.weight", "temporal.points.blocks.0.attn.kv.weight",
             "temporal.points.blocks.0.attn.gate_q.bias", "head.traj.0.weight"} <= names
+
+
+def test_layers_built_in_inference_mode_are_stacked_afresh() -> None:
+    """Inference tensors keep no version counter, so nothing is cached for them."""
+    with torch.inference_mode():
+        layers = _layers()
+        packed = PackedLinear(*layers)
+        x = torch.randn(3, 8)
+        torch.testing.assert_close(packed(x), _separate(layers, x))
+        layers[0].weight.mul_(3.0)
+        torch.testing.assert_close(packed(x), _separate(layers, x))

@@ -205,6 +205,7 @@ class SelectiveAttention(nn.Module):
         if dim % heads != 0:
             raise ValueError(f"width {dim} is not divisible by {heads} heads")
         self.dim, self.heads, self.mode = dim, heads, mode
+        self.gate_hidden = gate_hidden
         self.head_dim = dim // heads
         self.scale = scale if scale is not None else 1.0 / math.sqrt(self.head_dim)
         self.dropout = dropout
@@ -253,19 +254,23 @@ class SelectiveAttention(nn.Module):
         l_k = context.shape[1]
         h, d, dim = self.heads, self.head_dim, self.dim
         dense = self.mode == "dense"
+        gated = self.mode == "selective"
         gate_u = gate_v = None
+        # one split per projection (its backward is one cat; slices would each zero-fill a
+        # gradient of the whole projection)
         if context is query:
             proj = self.self_proj(query)  # [B, L, 3D (+ 2H)]: q | k v | gate_q | gate_k
-            qkv = proj[..., : 3 * dim].unflatten(-1, (3, h, d)).permute(2, 0, 3, 1, 4)
+            if gated:
+                proj, gate_u, gate_v = proj.split([3 * dim, self.gate_hidden, self.gate_hidden],
+                                                  dim=-1)
+            qkv = proj.unflatten(-1, (3, h, d)).permute(2, 0, 3, 1, 4)
             q, k, v = (qkv if dense else qkv.reshape(3, b * h, l_q, d)).unbind(0)
-            if self.mode == "selective":
-                gate_u, gate_v = proj[..., 3 * dim:].chunk(2, dim=-1)
         else:
             proj_q = self.query_proj(query)  # [B, L_q, D (+ H)]: q | gate_q
             proj_c = self.context_proj(context)  # [B, L_k, 2D (+ H)]: k v | gate_k
-            if self.mode == "selective":
-                gate_u, gate_v = proj_q[..., dim:], proj_c[..., 2 * dim:]
-                proj_q, proj_c = proj_q[..., :dim], proj_c[..., : 2 * dim]
+            if gated:
+                proj_q, gate_u = proj_q.split([dim, self.gate_hidden], dim=-1)
+                proj_c, gate_v = proj_c.split([2 * dim, self.gate_hidden], dim=-1)
             q = proj_q.unflatten(-1, (h, d)).transpose(1, 2)
             kv = proj_c.unflatten(-1, (2, h, d)).permute(2, 0, 3, 1, 4)
             if not dense:

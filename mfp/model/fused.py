@@ -1,4 +1,4 @@
-"""One fused call for Linear + bias + activation at CPU inference (issue 7).
+"""One fused call for Linear + bias + activation at CPU inference.
 
 `linear(x, layer, activation)` equals `activation(layer(x))` for activation in
 {'none', 'relu', 'gelu'} (GELU exact, erf form, like `nn.GELU()`). In eager CPU inference on a

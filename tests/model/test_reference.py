@@ -1,7 +1,7 @@
-"""Frozen outputs of MFPNet from before the issue-7 eager speed-ups (dropout skipped in eval,
-masks built once per forward, fused attention calls): the same weights must give the same
-predictions (within 1e-5) and every parameter / buffer name must still load strictly, so
-checkpoints trained on earlier code keep working.
+"""Frozen outputs of MFPNet, saved from an implementation without any of the eval-time
+shortcuts (dropout skipped in eval, shared masks, fused attention calls, packed projections):
+the same weights must give the same predictions (within 1e-5) and every parameter / buffer
+name must still load strictly, so checkpoints trained on earlier code keep working.
 
 `reference_outputs.pt` holds, per case: the MFPNet keyword arguments, its state_dict flattened
 into one tensor (names and shapes alongside; gate outputs and mix logits set away from their

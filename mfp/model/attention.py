@@ -63,6 +63,10 @@ from torch import Tensor, nn
 
 from mfp.model.fused import linear
 from mfp.model.packed import PackedLinear
+from mfp.model.scores import mix_scores, pair_gate, softmax_lastdim
+
+__all__ = ["ATTENTION_MODES", "AttentionMask", "SelectiveAttention", "build_attention_mask",
+           "lower_triangle", "softmax_lastdim"]
 
 ATTENTION_MODES: tuple[str, ...] = ("selective", "dense", "sparse", "weighted")
 
@@ -159,28 +163,6 @@ def _per_head(bias: Tensor, heads: int) -> Tensor:
     return bias.expand(b, heads, l_q, l_k).reshape(b * heads, l_q, l_k)
 
 
-# PyTorch's CPU softmax kernel takes a scalar path when the reduced axis is shorter than one
-# vector register (16 fp32 lanes with AVX-512): measured ~10x slower than exp / sum / div at
-# L_k = 11 (the trend branch), e.g. 5.2 ms vs 0.75 ms on [544, 4, 11, 11]; at L_k >= 16 the
-# kernel is the faster one. Same function either way (within float rounding, ~2e-7).
-_SHORT_SOFTMAX = 16
-
-
-def softmax_lastdim(x: Tensor) -> Tensor:
-    """softmax(x, dim=-1), composed by hand for short CPU rows (see `_SHORT_SOFTMAX`)."""
-    length = x.shape[-1]
-    # compilers and exporters keep the one softmax op (and no guard on a symbolic length)
-    if (not isinstance(length, int) or length >= _SHORT_SOFTMAX or x.device.type != "cpu"
-            or torch.compiler.is_compiling() or torch.compiler.is_exporting()):
-        return x.softmax(dim=-1)
-    e = x - x.amax(dim=-1, keepdim=True)
-    if torch.is_grad_enabled() and x.requires_grad:  # exp keeps its output for autograd
-        e = e.exp()
-        return e / e.sum(dim=-1, keepdim=True)
-    e = e.exp_()
-    return e.div_(e.sum(dim=-1, keepdim=True))
-
-
 class SelectiveAttention(nn.Module):
     """Multi-head attention with a dense / sparse / weighted / selective score map.
 
@@ -237,11 +219,8 @@ class SelectiveAttention(nn.Module):
     def _gate(self, u: Tensor, v: Tensor) -> Tensor:
         """u [B, L_q, H] (W_a s_a + c), v [B, L_k, H] (W_b s_b) -> G [B, 1, L_q, L_k]."""
         b, l_q, _ = u.shape
-        # in place: the [B, L_q, L_k, H] tensor is the gate's only L^2 cost, allocate it once
-        hidden = (u.unsqueeze(2) + v.unsqueeze(1)).relu_()
-        # F.linear, not the fused oneDNN call: with one output column that primitive is slower
-        return F.linear(hidden, self.gate_out.weight, self.gate_out.bias).sigmoid_().view(
-            b, 1, l_q, v.shape[1])
+        gate = pair_gate(u, v, self.gate_out.weight, self.gate_out.bias)
+        return gate.view(b, 1, l_q, v.shape[1])
 
     def _heads(self, query: Tensor, context: Tensor) -> tuple[Tensor, Tensor, Tensor,
                                                                 Tensor | None, Tensor | None]:
@@ -294,12 +273,13 @@ class SelectiveAttention(nn.Module):
         # and ReLU(-inf)^2 = 0
         scores = torch.baddbmm(head_bias, q, k.transpose(1, 2), alpha=self.scale).view(
             b, h, l_q, l_k)
-        attn = torch.relu(scores)  # ReLU keeps its output for autograd
-        attn = attn.square() if torch.is_grad_enabled() else attn.square_()
         if self.mode == "weighted":  # w_1 dense + w_2 sparse with w_1 + w_2 = 1
-            attn = attn.lerp_(softmax_lastdim(scores), self.mix_logits.softmax(dim=0)[0])
+            attn = mix_scores(scores, self.mix_logits.softmax(dim=0)[0])
         elif self.mode == "selective":
-            attn = attn.lerp_(softmax_lastdim(scores), self._gate(gate_u, gate_v))
+            attn = mix_scores(scores, self._gate(gate_u, gate_v))
+        else:
+            attn = torch.relu(scores)  # ReLU keeps its output for autograd
+            attn = attn.square() if torch.is_grad_enabled() else attn.square_()
         if dropout > 0.0:
             attn = self.attn_drop(attn)
         out = torch.bmm(attn.view(b * h, l_q, l_k), v).view(b, h, l_q, d).transpose(1, 2)

@@ -48,6 +48,9 @@ Speed (each is the same function, pinned by the tests and the frozen reference o
 - The mixes are one `torch.lerp` each: `lerp(SA, DA, G) = G DA + (1 - G) SA`, and for
   `weighted` `lerp(SA, DA, w_1)` (w_1 + w_2 = 1).
 - The gate's `[B, L_q, L_k, H]` hidden tensor is allocated once (ReLU and sigmoid in place).
+  In training, the mix and the gate are autograd Functions that save their inputs and
+  recompute the score-sized intermediates (and the hidden tensor) in backward
+  (`mfp.model.scores`): about 30 % less saved for backward, the same gradients.
 - Linear calls go through `mfp.model.fused`: one oneDNN call with the bias fused in at large
   eager inference batches, `F.linear` everywhere else.
 """

@@ -7,16 +7,10 @@ input instead (`x = [x_a ; x_b ; x_c]`, the weight is block-diagonal), which pac
 layers of parallel MLPs.
 
 The layers keep their own parameters, so state_dicts, checkpoints, optimiser state and
-per-parameter gradients are exactly those of the separate layers. The stacked tensors are
-built from them:
-- whenever autograd records (training), afresh on every call, so gradients flow to each
-  layer's parameters (torch.cat / the block placement are differentiable);
-- while tracing, compiling or exporting, afresh, so graphs keep the parameters as inputs;
-- otherwise (eval / inference) once, and reused while every parameter keeps its storage and
-  version counter: an optimiser step, `load_state_dict`, `nn.init.*` or `.to(...)` bumps one of
-  them and the next call rebuilds. (Writes through `param.data` bypass version counters; they
-  need `refresh()`. Parameters created inside inference mode have no version counter: they are
-  stacked afresh on every call.)
+per-parameter gradients are exactly those of the separate layers. The stacked tensors are built
+from them on every call (a few small copies of the weights): a cached copy would have to notice
+every way weights change, and writes through `param.data` (weight averaging, EMA swaps) leave no
+trace a cache could see, so a stale copy would give silently wrong outputs.
 """
 
 from __future__ import annotations
@@ -25,11 +19,6 @@ import torch
 from torch import Tensor, nn
 
 from mfp.model.fused import affine
-
-
-def _recording_graph() -> bool:
-    return (torch.is_grad_enabled() or torch.jit.is_tracing() or torch.jit.is_scripting()
-            or torch.compiler.is_compiling() or torch.compiler.is_exporting())
 
 
 class PackedLinear:
@@ -49,11 +38,6 @@ class PackedLinear:
         self.layers = layers
         self.block_diagonal = block_diagonal
         self.sizes = [layer.out_features for layer in layers]
-        self._key: tuple | None = None
-        self._packed: tuple[Tensor, Tensor] | None = None
-
-    def _tensors(self) -> list[Tensor]:
-        return [t for layer in self.layers for t in (layer.weight, layer.bias) if t is not None]
 
     def _pack(self) -> tuple[Tensor, Tensor]:
         weights = [layer.weight for layer in self.layers]
@@ -72,26 +56,11 @@ class PackedLinear:
         bias = torch.cat(biases) if len(biases) > 1 else biases[0]
         return weight, bias
 
-    def refresh(self) -> None:
-        """Forget the stacked inference copy (rebuilt by the next call)."""
-        self._key = self._packed = None
-
     def packed(self) -> tuple[Tensor, Tensor | None]:
         """The stacked (weight [sum out, in], bias [sum out])."""
         if len(self.layers) == 1 and not self.block_diagonal:  # nothing to stack
             return self.layers[0].weight, self.layers[0].bias
-        if _recording_graph():
-            return self._pack()
-        try:
-            key = tuple((t.data_ptr(), t._version) for t in self._tensors())
-        except RuntimeError:  # parameters made in inference mode keep no version counter
-            return self._pack()
-        if key != self._key or self._packed is None:
-            # a normal (not an inference-mode) tensor, so it may be read outside inference mode
-            with torch.inference_mode(False), torch.no_grad():
-                self._packed = self._pack()
-            self._key = key
-        return self._packed
+        return self._pack()
 
     def __call__(self, x: Tensor, activation: str = "none") -> Tensor:
         weight, bias = self.packed()

@@ -56,7 +56,7 @@ def test_training_gradients_reach_each_layer_unchanged() -> None:
             torch.testing.assert_close(p.grad, q.grad, atol=1e-6, rtol=1e-6)
 
 
-def test_inference_copy_follows_every_parameter_update() -> None:
+def test_outputs_follow_every_parameter_update() -> None:
     layers = _layers()
     packed = PackedLinear(*layers)
     x = torch.randn(3, 8)
@@ -81,18 +81,16 @@ def test_inference_copy_follows_every_parameter_update() -> None:
     for layer in layers:
         layer.double()  # new storage
     check()
-    with torch.no_grad():
-        layers[0].weight.data.mul_(2.0)  # .data bypasses the version counter: refresh()
-    packed.refresh()
+    layers[0].weight.data.mul_(2.0)  # no version counter sees this: nothing may be cached
     check()
 
 
-def test_inference_copy_can_be_read_outside_inference_mode() -> None:
+def test_inference_outputs_can_be_read_outside_inference_mode() -> None:
     layers = _layers()
     packed = PackedLinear(*layers)
     x = torch.randn(3, 8)
     with torch.inference_mode():
-        packed(x)  # builds the stacked copy
+        packed(x)
     with torch.no_grad():
         torch.testing.assert_close(packed(x), _separate(layers, x))
     y = packed(x.requires_grad_())  # autograd: built afresh from the parameters
@@ -114,8 +112,7 @@ def test_packing_adds_no_state() -> None:
             "temporal.points.blocks.0.attn.gate_q.bias", "head.traj.0.weight"} <= names
 
 
-def test_layers_built_in_inference_mode_are_stacked_afresh() -> None:
-    """Inference tensors keep no version counter, so nothing is cached for them."""
+def test_layers_built_in_inference_mode() -> None:
     with torch.inference_mode():
         layers = _layers()
         packed = PackedLinear(*layers)

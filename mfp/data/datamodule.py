@@ -15,6 +15,11 @@ loader starts there, so a run killed mid-epoch and resumed trains on exactly the
 uninterrupted run would. Loaders draw from their own generator, never the global torch RNG, so
 dropout's random stream does not depend on how often loaders were iterated. (With
 `augment_rotation`, the one batch prefetched before the RNG state is restored gets another angle.)
+
+Several processes (DDP): the loaders shard by the trainer's rank themselves (the trainer configs
+set `use_distributed_sampler: false`), so that every rank runs the same number of batches per
+epoch and validation/test count each scene once (`SizeBucketBatchSampler`); the predict split
+is strided over the ranks and gathered back by `mfp.distributed.gather_predictions`.
 """
 
 from __future__ import annotations
@@ -22,6 +27,7 @@ from __future__ import annotations
 import logging
 import math
 import os
+from collections.abc import Sequence
 from pathlib import Path
 
 import lightning as L
@@ -30,10 +36,12 @@ from torch.utils.data import DataLoader
 
 from mfp.data.batch import SceneBatch, collate_scenes
 from mfp.data.cache import CachedScenes, build_cache, cache_dir, check_cache
+from mfp.data.corruption import Corruption
 from mfp.data.sources.base import SceneSource
 
 log = logging.getLogger(__name__)
 
+ROLES = ("train", "val", "test", "predict")
 STAGE_SPLITS = {"fit": ("train", "val"), "validate": ("val",), "test": ("test",), "predict": ("predict",)}
 
 
@@ -71,6 +79,10 @@ class RandomRotation:
         return rotate_batch(batch, angle)
 
 
+def _ceil_div(a: int, b: int) -> int:
+    return -(-a // b)
+
+
 class SizeBucketBatchSampler(torch.utils.data.Sampler[list[int]]):
     """Batches of scenes with similar agent counts, so padding costs little.
 
@@ -80,7 +92,15 @@ class SizeBucketBatchSampler(torch.utils.data.Sampler[list[int]]):
     cut into batches, and the batches shuffled again (the length-grouping of NLP loaders). For
     evaluation (`shuffle=False`) scenes are simply taken in order of agent count.
 
-    Under DDP each rank takes every world_size-th batch of the same permutation.
+    Under DDP every rank gets the same number of batches, or the ranks with fewer would leave
+    the others waiting in the gradient all-reduce (and an evaluation rank would be one
+    `sync_dist` short). Training, like Lightning's `DistributedSampler`: the epoch's batches
+    are padded by repeating its first batches up to a multiple of `world_size`
+    (`drop_last=True` drops the remainder instead, with the incomplete last batch), and each
+    rank takes every world_size-th batch of the same permutation. Evaluation repeats nothing,
+    so metrics count every scene exactly once: the scenes (in order of agent count) are cut
+    into `world_size` x ceil(N / (world_size x batch_size)) batches of near-equal size, at
+    most `batch_size` each, dealt round-robin to the ranks.
 
     Resuming: `start_at(epoch, batch)` makes the next iteration serve that epoch's batches from
     index `batch` on (the ones a killed run had not trained on yet), so a resumed run sees the
@@ -111,21 +131,34 @@ class SizeBucketBatchSampler(torch.utils.data.Sampler[list[int]]):
         self.epoch, self._skip = int(epoch), int(batch)
 
     def _batches(self, epoch: int) -> list[list[int]]:
+        """This rank's batches of epoch `epoch`."""
         n = len(self.counts)
-        if self.shuffle:
-            g = torch.Generator().manual_seed(self.seed + epoch)
-            order = torch.randperm(n, generator=g)
-            pools = [order[i:i + self.pool] for i in range(0, n, self.pool)]
-            pools = [p[torch.argsort(self.counts[p], stable=True)] for p in pools]
-            batches = [b.tolist() for p in pools for b in p.split(self.batch_size)]
-            perm = torch.randperm(len(batches), generator=g).tolist()
-            batches = [batches[i] for i in perm]
-        else:
+        if not self.shuffle:
             order = torch.argsort(self.counts, stable=True)
-            batches = [b.tolist() for b in order.split(self.batch_size)]
+            if self.world_size == 1:
+                return [b.tolist() for b in order.split(self.batch_size)]
+            if n < self.world_size:
+                raise ValueError(f"{n} evaluation scenes cannot give each of the {self.world_size} "
+                                 "ranks a batch: evaluate on fewer devices (trainer.devices)")
+            parts = order.tensor_split(self.world_size * self._per_rank_eval())
+            return [b.tolist() for b in parts[self.rank::self.world_size]]
+        g = torch.Generator().manual_seed(self.seed + epoch)
+        order = torch.randperm(n, generator=g)
+        pools = [order[i:i + self.pool] for i in range(0, n, self.pool)]
+        pools = [p[torch.argsort(self.counts[p], stable=True)] for p in pools]
+        batches = [b.tolist() for p in pools for b in p.split(self.batch_size)]
+        perm = torch.randperm(len(batches), generator=g).tolist()
+        batches = [batches[i] for i in perm]
         if self.drop_last:
             batches = [b for b in batches if len(b) == self.batch_size]
+            batches = batches[:len(batches) - len(batches) % self.world_size]
+        else:
+            short = -len(batches) % self.world_size
+            batches += (batches * (1 + short // max(1, len(batches))))[:short]
         return batches[self.rank::self.world_size]
+
+    def _per_rank_eval(self) -> int:
+        return _ceil_div(len(self.counts), self.world_size * self.batch_size)
 
     def __iter__(self):
         # A generator: nothing happens until the first batch is asked for. DataLoader calls
@@ -143,8 +176,11 @@ class SizeBucketBatchSampler(torch.utils.data.Sampler[list[int]]):
 
     def __len__(self) -> int:
         n = len(self.counts)
-        full = n // self.batch_size if self.drop_last else -(-n // self.batch_size)
-        return len(range(self.rank, full, self.world_size))
+        if not self.shuffle:
+            return _ceil_div(n, self.batch_size) if self.world_size == 1 else self._per_rank_eval()
+        if self.drop_last:
+            return (n // self.batch_size) // self.world_size
+        return _ceil_div(_ceil_div(n, self.batch_size), self.world_size)
 
 
 class TrajectoryDataModule(L.LightningDataModule):
@@ -170,8 +206,14 @@ class TrajectoryDataModule(L.LightningDataModule):
             their source as `${..root}`, the module only keeps it for logs.
         fold: the fold of a cross-validated data set (ETH/UCY's held-out scene, `data.fold=hotel`),
             handed to the source the same way.
-        bucket_by_size: batch scenes of similar agent counts together (much less padding).
+        bucket_by_size: batch scenes of similar agent counts together (much less padding);
+            off, the same sampler deals batches of random scenes.
         seed: seed of the training order.
+        corruption: corrupts the histories of val/test/predict batches (`eval.corruption`);
+            never applied to training batches.
+        roles: the roles this module serves (train, val, test, predict; None: all four). A task
+            passes the ones it uses, so only their splits are read and cached: predicting a
+            test-only folder needs no train split, and evaluating builds no training cache.
     """
 
     def __init__(self, source: SceneSource, cache_dir: str | os.PathLike = "data/cache",
@@ -182,7 +224,8 @@ class TrajectoryDataModule(L.LightningDataModule):
                  convention: str = "argoverse", ks: tuple[int, ...] = (6,), num_modes: int | None = None,
                  main_metric: str | None = None, root: str | os.PathLike | None = None,
                  fold: str | None = None,
-                 bucket_by_size: bool = True, seed: int = 0):
+                 bucket_by_size: bool = True, seed: int = 0,
+                 corruption: Corruption | None = None, roles: Sequence[str] | None = None):
         super().__init__()
         self.bucket_by_size = bool(bucket_by_size)
         self.seed = int(seed)
@@ -204,6 +247,11 @@ class TrajectoryDataModule(L.LightningDataModule):
         self.augment_rotation = bool(augment_rotation)
         self.splits = {"train": "train", "val": "val", "test": "test", "predict": "test"}
         self.splits.update(dict(splits or {}))
+        if roles is not None:
+            unknown = sorted(set(roles) - set(ROLES))
+            if unknown:
+                raise ValueError(f"roles {unknown} are not among {list(ROLES)}")
+            self.splits = {r: s for r, s in self.splits.items() if r in roles}
         self.pin_memory = bool(pin_memory)
         self.verify = verify
         self.persistent_workers = bool(persistent_workers)
@@ -211,35 +259,45 @@ class TrajectoryDataModule(L.LightningDataModule):
         self.datasets: dict[str, CachedScenes] = {}
         self.train_sampler: SizeBucketBatchSampler | None = None
         self._resume: dict | None = None
-        self.corruption = None  # mfp.data.corruption.Corruption for val/test/predict, set by run
+        self.corruption = corruption if corruption is not None and corruption.active else None
 
     @property
     def timing(self):
         return self.source.timing
 
-    def _configured(self) -> list[str]:
+    def source_splits(self) -> list[str]:
         """Distinct source splits that this data module serves and the source defines."""
-        available = getattr(self.source, "configs", None)
+        available = self.source.splits()
         names = []
         for split in self.splits.values():
-            if split is None or split in names:
-                continue
-            if available is not None and split not in available:
-                continue
-            names.append(split)
+            if split is not None and split not in names and split in available:
+                names.append(split)
         return names
 
+    def input_spec(self) -> dict:
+        """What shapes a network's input and output on this data: the source's spec
+        (`SceneSource.input_spec`) and the number of modes predicted. Checkpoints record it;
+        another data set with the same spec can be evaluated with them."""
+        return {**self.source.input_spec(), "num_modes": self.num_modes}
+
+    def cache_keys(self) -> dict[str, str]:
+        """{split: cache key} of the splits it serves: what a checkpoint records of its data."""
+        return {split: cache_dir(self.cache_root, self.source, split)[1]
+                for split in self.source_splits()}
+
     def prepare_data(self) -> None:
-        for split in self._configured():
+        for split in self.source_splits():
             build_cache(self.source, split, self.cache_root, num_workers=self.preprocess_workers,
                         progress=self.progress, verify=self.verify)
 
     def setup(self, stage: str | None = None) -> None:
-        roles = ("train", "val", "test", "predict") if stage is None else STAGE_SPLITS[stage]
+        roles = ROLES if stage is None else STAGE_SPLITS[stage]
         for role in roles:
             split = self.splits.get(role)
             if split is None or role in self.datasets:
                 continue
+            if stage is None and split not in self.source.splits():
+                continue  # everything the source has; a stage asks for its splits by name
             path, key = cache_dir(self.cache_root, self.source, split)
             problem = check_cache(path, key, verify="size")
             if problem is not None:
@@ -253,6 +311,10 @@ class TrajectoryDataModule(L.LightningDataModule):
 
     def dataset(self, role: str) -> CachedScenes:
         """The opened cache serving `role` (train/val/test/predict), set up on first use."""
+        if self.splits.get(role) is None:
+            raise KeyError(f"this data module does not serve the {role!r} role (it serves "
+                           f"{sorted(r for r, s in self.splits.items() if s is not None)}); set "
+                           f"data.splits.{role}=<split name> or run a task that uses it")
         if role not in self.datasets:
             self.setup({"train": "fit", "val": "validate"}.get(role, role))
         return self.datasets[role]
@@ -261,7 +323,7 @@ class TrajectoryDataModule(L.LightningDataModule):
         self.dataset(role)
         train = role == "train"
         collate = RandomRotation() if (train and self.augment_rotation) else collate_scenes
-        if not train and self.corruption is not None and self.corruption.active:
+        if not train and self.corruption is not None:
             collate = self.corruption  # evaluation under corrupted histories (eval.corruption)
         ds = self.datasets[role]
         batch_size = self.batch_size if train else self.eval_batch_size
@@ -271,24 +333,29 @@ class TrajectoryDataModule(L.LightningDataModule):
         # dropout's random stream is the same whether or not a run was interrupted and resumed
         # (DataLoader draws its workers' base seed from this generator at every iter()).
         common["generator"] = torch.Generator().manual_seed(self.seed)
-        # predict keeps the data set's order (Lightning also rebuilds its batch sampler there)
-        if self.bucket_by_size and role != "predict":
-            rank, world = 0, 1
-            if self.trainer is not None and train:
-                rank, world = self.trainer.global_rank, self.trainer.world_size
-            sampler = SizeBucketBatchSampler(ds.counts, batch_size, shuffle=shuffle, seed=self.seed,
-                                             rank=rank, world_size=world)
-            if self.trainer is not None and train:
-                sampler.set_epoch(self.trainer.current_epoch)
-                self._resume_sampler(sampler)
-                self.train_sampler = sampler
-            return DataLoader(ds, batch_sampler=sampler, **common)
-        if train and self.trainer is not None and self.trainer.world_size > 1:
-            sampler = torch.utils.data.DistributedSampler(
-                ds, num_replicas=self.trainer.world_size, rank=self.trainer.global_rank,
-                shuffle=shuffle, seed=self.seed)
+        rank, world = self._ranks()
+        if role == "predict":
+            # the data set's order (Lightning rebuilds a predict loader's batch sampler anyway);
+            # under DDP a strided share per rank, padded to equal counts with repeats that
+            # mfp.distributed.gather_predictions drops again
+            sampler = None if world == 1 else torch.utils.data.DistributedSampler(
+                ds, num_replicas=world, rank=rank, shuffle=False)
             return DataLoader(ds, batch_size=batch_size, sampler=sampler, **common)
-        return DataLoader(ds, batch_size=batch_size, shuffle=shuffle, drop_last=False, **common)
+        # without bucketing all scenes share one size: the same sampler deals random batches
+        counts = ds.counts if self.bucket_by_size else torch.zeros(len(ds), dtype=torch.long)
+        sampler = SizeBucketBatchSampler(counts, batch_size, shuffle=shuffle, seed=self.seed,
+                                         rank=rank, world_size=world)
+        if self.trainer is not None and train:
+            sampler.set_epoch(self.trainer.current_epoch)
+            self._resume_sampler(sampler)
+            self.train_sampler = sampler
+        return DataLoader(ds, batch_sampler=sampler, **common)
+
+    def _ranks(self) -> tuple[int, int]:
+        """(global rank, world size) of the trainer's processes; (0, 1) without a trainer."""
+        if self.trainer is None:
+            return 0, 1
+        return int(self.trainer.global_rank), int(self.trainer.world_size)
 
     # ----------------------------------------------------------------------------- resuming
     def state_dict(self) -> dict:

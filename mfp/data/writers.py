@@ -56,6 +56,35 @@ def _as_arrays(scene_ids: Sequence[str], traj, probs, t_fut: int, fmt: str):
     return ids, traj, probs
 
 
+def write_predictions_npz(path: str | os.PathLike, scene_ids: Sequence[str], traj,
+                          probs) -> Path:
+    """`predictions.npz` (scene_id [N], traj [N, K, T_f, 2] global, probs [N, K]), atomically."""
+    def write(tmp: Path) -> None:
+        with open(tmp, "wb") as f:  # a file object: np.savez would append .npz to a name
+            np.savez(f, scene_id=np.array(list(scene_ids)), traj=traj, probs=probs)
+
+    return _atomic(path, write)
+
+
+def completeness(expected: Sequence[str], written: Sequence[str],
+                 skipped: Sequence[dict] = ()) -> dict:
+    """What a submission lacks against its split: `{"count", "ids", "skipped_inputs"}`.
+
+    `expected` are the scene ids of the split's cache, `written` the ids in the file and
+    `skipped` the inputs the build left out (`SceneSource.skip_report`: file and reason), which
+    never became scenes; `count` is missing scenes plus skipped inputs. An id written twice is an
+    error: a submission must not hold two answers for one scene.
+    """
+    seen: set[str] = set()
+    twice = sorted({i for i in written if i in seen or seen.add(i)})
+    if twice:
+        raise ValueError(f"{len(twice)} scene ids are written twice (first {twice[:5]}): the "
+                         "predictions were gathered with duplicates")
+    missing = [i for i in expected if i not in seen]
+    skipped = [dict(r) for r in skipped]
+    return {"count": len(missing) + len(skipped), "ids": missing, "skipped_inputs": skipped}
+
+
 def _atomic(path: str | os.PathLike, write) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -149,7 +178,7 @@ def write_av2_parquet(path: str | os.PathLike, scene_ids: Sequence[str], traj, p
 
     Scene ids are `<scenario_id>/<track_id>`; pass `track_ids` when the ids are plain scenario ids.
     """
-    import pyarrow as pa
+    import pyarrow as pa  # only AV2 submissions need pyarrow; a slow import for everyone else
     import pyarrow.parquet as pq
 
     ids, traj, probs = _as_arrays(scene_ids, traj, probs, 60, "Argoverse 2")
@@ -181,7 +210,7 @@ def write_av2_parquet(path: str | os.PathLike, scene_ids: Sequence[str], traj, p
 
 def read_av2_parquet(path: str | os.PathLike) -> dict[str, dict[str, tuple[np.ndarray, np.ndarray]]]:
     """{scenario_id: {track_id: (traj [K, 60, 2], probs [K])}}, modes in file order."""
-    import pyarrow.parquet as pq
+    import pyarrow.parquet as pq  # only AV2 submissions need pyarrow
 
     table = pq.read_table(path)
     missing = [c for c in AV2_COLUMNS if c not in table.column_names]

@@ -1,4 +1,4 @@
-"""Item 7: nothing unpickles untrusted files. Checkpoints load with `weights_only=True`, arrays
+"""Nothing unpickles untrusted files. Checkpoints load with `weights_only=True`, arrays
 with `allow_pickle=False`, YAML with safe loaders; a scan of the source enforces it."""
 
 from __future__ import annotations
@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from mfp.callbacks import CheckpointMismatchError, load_checkpoint
+from mfp.checkpoints import CheckpointMismatchError, load_checkpoint
 
 REPO = Path(__file__).resolve().parents[2]
 SCANNED = ["mfp", "experiments", "benchmarks"]

@@ -4,7 +4,7 @@ One parquet per scenario (`root/{train,val,test}/<scenario_id>/scenario_<scenari
 read with pyarrow; 110 timesteps at 10 Hz, 50 observed + 60 future (test scenarios have only the
 50 observed). The focal track is the target.
 
-Choices the issue left open and how we resolved them:
+Choices the format leaves open and how we resolved them:
 - Time grid: the `timestep` column (0..109) is the step index; rows at or beyond 50 + 60 are
   ignored, and in unlabelled splits everything from step 50 on is.
 - Neighbours: as for Argoverse 1, tracks observed at the current step (49) within `radius` of
@@ -30,6 +30,7 @@ from mfp.data.sources._inputs import (
     SkipReporting,
     check_coordinates,
     check_on_error,
+    check_skip_fraction,
     chunks,
     select_neighbours,
 )
@@ -47,7 +48,7 @@ READER_VERSION = 2  # 2: scenes carry heading-change manoeuvre labels (mfp.data.
 
 
 def _is_number(t) -> bool:
-    import pyarrow as pa
+    import pyarrow as pa  # loaded by the AV2 reader only: a slow import for the other sources
 
     return pa.types.is_floating(t) or pa.types.is_integer(t)
 
@@ -60,7 +61,7 @@ def _fix(path) -> str:
 def read_scenario(path: str | os.PathLike, timing: Timing, labeled: bool, radius: float | None,
                   max_neighbors: int | None, heading_min_dist: float = 0.5) -> Scene:
     """One scenario parquet -> the focal track's scene; `InputError` on bad input."""
-    import pyarrow as pa
+    import pyarrow as pa  # loaded by the AV2 reader only (see _is_number)
     import pyarrow.compute as pc
     import pyarrow.parquet as pq
 
@@ -159,17 +160,18 @@ class Av2Source(SkipReporting, SceneSource):
         splits: split -> folder under root; every `scenario_*.parquet` below it is one scene.
         unlabeled_splits: splits with only the observed steps (the official test).
         radius, max_neighbors: neighbour selection at the current step (None: no limit).
-        files_per_unit, on_error, skip_report_dir: as for `ArgoverseSource`.
+        files_per_unit, on_error, skip_report_dir, max_skip_fraction: as for `ArgoverseSource`.
     """
 
     name = "av2"
+    reader_version = READER_VERSION
     timing = Timing(dt=0.1, t_hist=50, t_fut=60)
 
     def __init__(self, root: str | os.PathLike | None = None, splits: dict | None = None,
                  unlabeled_splits=("test",), radius: float | None = 50.0,
                  max_neighbors: int | None = 64, heading_min_dist: float = 0.5,
                  files_per_unit: int = 64, on_error: str = "raise",
-                 skip_report_dir: str | None = None):
+                 skip_report_dir: str | None = None, max_skip_fraction: float = 0.05):
         self.root = None if root is None else str(root)
         self.split_dirs = dict(splits or {"train": "train", "val": "val", "test": "test"})
         self.unlabeled = tuple(unlabeled_splits or ())
@@ -179,6 +181,7 @@ class Av2Source(SkipReporting, SceneSource):
         self.files_per_unit = int(files_per_unit)
         self.on_error = check_on_error(on_error)
         self.skip_report_dir = skip_report_dir
+        self.max_skip_fraction = check_skip_fraction(max_skip_fraction)
         self._files: dict[str, list[Path]] = {}
 
     def __getstate__(self):
@@ -207,6 +210,9 @@ class Av2Source(SkipReporting, SceneSource):
         self._files[split] = files
         return files
 
+    def input_count(self, split: str) -> int:
+        return len(self.split_files(split))
+
     def has_future(self, split: str) -> bool:
         return split not in self.unlabeled
 
@@ -230,6 +236,7 @@ class Av2Source(SkipReporting, SceneSource):
             "source": self.name, "reader_version": READER_VERSION, "split": split,
             "labeled": self.has_future(split), "radius": self.radius,
             "max_neighbors": self.max_neighbors, "heading_min_dist": self.heading_min_dist,
-            "on_error": self.on_error, "timing": [self.timing.dt, self.timing.t_hist, self.timing.t_fut],
-            "files": file_list_fingerprint(self.split_files(split)),
+            "on_error": self.on_error, "files_per_unit": self.files_per_unit,
+            "timing": [self.timing.dt, self.timing.t_hist, self.timing.t_fut],
+            "files": file_list_fingerprint(self.split_files(split), self.input_root()),
         }

@@ -1,21 +1,27 @@
-"""nuScenes prediction: the v1.0 JSON tables and the challenge split -> one scene per token.
+"""nuScenes prediction: the v1.0 JSON tables and the prediction challenge split -> one scene per token.
 
-Reads `root/<version>/{sample,sample_annotation,instance,category,scene,log}.json` and
-`root/maps/prediction/prediction_scenes.json` (`{split: ["<instance>_<sample>", ...]}` for
-train, train_val, val, mini_train, mini_val) directly with `json`: no nuscenes-devkit (it pins
-numpy < 2). 2 Hz, 4 past + current, 12 future; the target is the token's instance, its
-neighbours the other annotated agents of the token's sample.
+Reads the release as it ships (`data.root`):
+- `root/<version>/{sample,sample_annotation,instance,category,scene,log}.json` (v1.0-trainval
+  or v1.0-mini), directly with `json`: no nuscenes-devkit at run time (it pins numpy < 2);
+- `root/maps/prediction/prediction_scenes.json` from the map expansion, keyed by scene name:
+  `{"scene-0061": ["<instance>_<sample>", ...], ...}`.
+2 Hz, 4 past + current, 12 future; the target is the token's instance, its neighbours the other
+annotated agents of the token's sample.
 
-Choices the issue left open and how we resolved them:
+Splits: `mfp.data.sources.nuscenes_splits` derives the challenge splits exactly as the devkit's
+`get_prediction_challenge_split` does. `splits` maps the data module's train/val/test onto
+challenge split names; left unset it follows `version`: v1.0-trainval -> train / train_val / val
+(the challenge's held-out test set is not in prediction_scenes.json; published numbers are on
+val), v1.0-mini -> mini_train / mini_val / mini_val. A scene with tokens in the split whose name
+the version's scene.json lacks (challenge `train` asked of v1.0-mini, say) is an `InputError`
+naming the scene, or under `on_error=skip` one counted skip per scene.
+
+Choices the format leaves open and how we resolved them:
 - Time grid: the scene's chain of samples (`prev`/`next`) around the token's sample; an agent
   is observed at a step when it has an annotation in that sample. The devkit's PredictHelper
   walks the instance's own annotation chain within 2 s (6 s) plus a 0.15 s buffer; on regular
   2 Hz data both give the same positions in the same order, and a missing annotation here is a
   masked step rather than a shift of the later ones.
-- Splits: the data module's train/val/test are mapped onto the challenge's names by `splits`,
-  by default train -> train, val -> train_val, test -> val (the challenge's held-out test set
-  is not in prediction_scenes.json; published numbers are on val). Use mini_train / mini_val
-  with v1.0-mini.
 - Neighbours: annotations of the current sample whose category starts with one of
   `neighbor_categories` (vehicles and humans by default: cones and barriers are not agents),
   nearest first, within `radius`, at most `max_neighbors`. Types: vehicle.bicycle and
@@ -25,12 +31,12 @@ Choices the issue left open and how we resolved them:
   axis is the target's box yaw at the current sample (as the devkit's agent frame); `motion`
   estimates it from positions like the map-free sources do.
 - Tables are loaded once per worker process and indexed by token (module-level cache keyed by
-  the files' sizes and mtimes); they are never pickled with the source.
+  the files' sizes and mtimes); they are never pickled with the source. The parent process reads
+  only scene.json and prediction_scenes.json (to list the tokens).
 """
 
 from __future__ import annotations
 
-import json
 import math
 import os
 from pathlib import Path
@@ -39,20 +45,26 @@ import numpy as np
 
 from mfp.data.batch import AGENT_TYPES, Scene
 from mfp.data.sources._inputs import (
-    MAX_ABS_COORD,
     InputError,
     SkipReporting,
     check_on_error,
+    check_skip_fraction,
     chunks,
 )
 from mfp.data.sources.base import SceneSource, Timing, file_list_fingerprint
+from mfp.data.sources.nuscenes_splits import (
+    CHALLENGE_SPLITS,
+    DEFAULT_SPLITS,
+    SPLIT_FILE,
+    challenge_scenes,
+    read_prediction_scenes,
+    scene_list_key,
+)
+from mfp.data.sources.nuscenes_tables import TABLES, NuScenesTables, load_tables, scene_names
 from mfp.data.tracks import scenes_from_tracks
 
-TABLES = ("sample", "sample_annotation", "instance", "category", "scene", "log")
-SPLIT_FILE = Path("maps") / "prediction" / "prediction_scenes.json"
-CHALLENGE_SPLITS = ("train", "train_val", "val", "mini_train", "mini_val")
 _T = {name: i for i, name in enumerate(AGENT_TYPES)}
-READER_VERSION = 2  # 2: scenes carry heading-change manoeuvre labels (mfp.data.tracks)
+READER_VERSION = 3  # 3: challenge splits from the devkit's scene lists (scene-keyed split file)
 
 
 def agent_type(category: str) -> int:
@@ -69,99 +81,6 @@ def quaternion_yaw(q) -> float:
     """Yaw (rotation about z) of a nuScenes quaternion [w, x, y, z]."""
     w, x, y, z = (float(v) for v in q)
     return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
-
-
-class NuScenesTables:
-    """The tables a prediction reader needs, indexed by token."""
-
-    def __init__(self, table_dir: Path):
-        self.dir = table_dir
-        raw = {name: self._load(name) for name in TABLES}
-        self._check_records(raw)
-        try:
-            self.sample = {r["token"]: r for r in raw["sample"]}
-            self.category = {r["token"]: r["name"] for r in raw["category"]}
-            self.instance_category = {r["token"]: self.category[r["category_token"]]
-                                      for r in raw["instance"]}
-            self.ann: dict[tuple[str, str], dict] = {}
-            self.by_sample: dict[str, list[dict]] = {}
-            for r in raw["sample_annotation"]:
-                self.ann[(r["instance_token"], r["sample_token"])] = r
-                self.by_sample.setdefault(r["sample_token"], []).append(r)
-        except (KeyError, TypeError) as err:
-            raise InputError(table_dir, f"a record lacks the key {err} (or refers to a token that "
-                             "is not in its table)", "The tables must follow the nuScenes v1.0 "
-                             "schema; re-extract the data set", field=str(err)) from err
-
-    # the fields the reader uses, per table: (key, check, what it must be)
-    _TOKEN = (lambda v: isinstance(v, str), "a string token")
-    _LINK = (lambda v: isinstance(v, str), "a string token ('' for none)")
-    _SCHEMA = {
-        "sample": {"token": _TOKEN, "prev": _LINK, "next": _LINK},
-        "category": {"token": _TOKEN, "name": (lambda v: isinstance(v, str), "a string")},
-        "instance": {"token": _TOKEN, "category_token": _TOKEN},
-        "sample_annotation": {
-            "instance_token": _TOKEN, "sample_token": _TOKEN,
-            "translation": (lambda v: _numbers(v, 2), f"a list of at least 2 finite numbers "
-                            f"within ±{MAX_ABS_COORD:g} m"),
-            "rotation": (lambda v: _numbers(v, 4, exact=True, limit=1e3),
-                         "a quaternion [w, x, y, z] of 4 finite numbers")},
-    }
-
-    def _check_records(self, raw: dict[str, list]) -> None:
-        """Every record the reader touches has its fields with the right types and finite
-        values; otherwise an `InputError` naming the table file, the record and the field."""
-        for table, fields in self._SCHEMA.items():
-            path = self.dir / f"{table}.json"
-            for i, r in enumerate(raw[table]):
-                if not isinstance(r, dict):
-                    raise InputError(path, f"record {i} is a {type(r).__name__}, not an object",
-                                     "Re-extract the table")
-                for key, (ok, what) in fields.items():
-                    if key not in r:
-                        raise InputError(path, f"record {i} lacks the key", "Re-extract the table "
-                                         "(nuScenes v1.0 schema)", field=key)
-                    if not ok(r[key]):
-                        raise InputError(path, f"record {i} holds {str(r[key])[:60]!r}, expected "
-                                         f"{what}", "Re-extract the table", field=key)
-
-    def _load(self, name: str) -> list[dict]:
-        path = self.dir / f"{name}.json"
-        try:
-            with open(path) as f:
-                table = json.load(f)
-        except FileNotFoundError as err:
-            raise InputError(path, "is missing", f"data.root must hold <version>/{{{','.join(TABLES)}"
-                             "}.json and maps/prediction/prediction_scenes.json; check data.root "
-                             "and data.source.version") from err
-        except ValueError as err:
-            raise InputError(path, f"is not valid JSON ({err})", "Re-extract the table") from err
-        if not isinstance(table, list):
-            raise InputError(path, f"holds a {type(table).__name__}, expected a list of records",
-                             "Re-extract the table")
-        return table
-
-
-def _numbers(v, n: int, exact: bool = False, limit: float = MAX_ABS_COORD) -> bool:
-    """v is a list of (at least, or exactly) n finite numbers within ±limit."""
-    if not isinstance(v, list) or len(v) < n or (exact and len(v) != n):
-        return False
-    return all(isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
-               and abs(x) <= limit for x in v[:n])
-
-
-_TABLE_CACHE: dict[tuple, NuScenesTables] = {}
-
-
-def load_tables(table_dir: Path) -> NuScenesTables:
-    """The tables of `table_dir`, parsed once per process (keyed by the files' sizes, mtimes)."""
-    key = (str(table_dir),) + tuple(
-        (p.stat().st_size, p.stat().st_mtime_ns) if p.exists() else None
-        for p in (table_dir / f"{n}.json" for n in TABLES))
-    if key not in _TABLE_CACHE:
-        _TABLE_CACHE.clear()  # one database per process at a time: they are large
-        _TABLE_CACHE[key] = NuScenesTables(table_dir)
-    return _TABLE_CACHE[key]
 
 
 def token_scene(db: NuScenesTables, token: str, timing: Timing, neighbor_categories: tuple,
@@ -228,27 +147,34 @@ class NuScenesSource(SkipReporting, SceneSource):
     Args:
         root: the nuScenes folder (holding `<version>/` and `maps/prediction/`).
         version: the table folder, v1.0-trainval or v1.0-mini.
-        splits: data-module split -> challenge split name in prediction_scenes.json.
+        splits: data-module split -> challenge split (train, train_val, val, mini_train,
+            mini_val); None: `DEFAULT_SPLITS[version]`.
         neighbor_categories: category prefixes that count as agents.
         radius, max_neighbors: neighbour selection at the current sample (None: no limit).
         heading: "annotation" (box yaw) or "motion" (from positions).
         tokens_per_unit: challenge tokens per work unit.
-        on_error, skip_report_dir: as for `ArgoverseSource` (a bad token is skipped and counted).
+        on_error, skip_report_dir, max_skip_fraction: as for `ArgoverseSource` (a bad token is
+            skipped and counted).
     """
 
     name = "nuscenes"
+    reader_version = READER_VERSION
     timing = Timing(dt=0.5, t_hist=5, t_fut=12)
 
     def __init__(self, root: str | os.PathLike | None = None, version: str = "v1.0-trainval",
                  splits: dict | None = None, neighbor_categories=("vehicle.", "human."),
                  radius: float | None = None, max_neighbors: int | None = 64,
                  heading: str = "annotation", tokens_per_unit: int = 256, on_error: str = "raise",
-                 skip_report_dir: str | None = None):
+                 skip_report_dir: str | None = None, max_skip_fraction: float = 0.05):
         if heading not in ("annotation", "motion"):
             raise ValueError(f"data.source.heading={heading!r}: use 'annotation' or 'motion'")
         self.root = None if root is None else str(root)
         self.version = version
-        self.split_names = dict(splits or {"train": "train", "val": "train_val", "test": "val"})
+        if splits is None and version not in DEFAULT_SPLITS:
+            raise ValueError(f"data.source.version={version!r} has no default challenge splits "
+                             f"(only {', '.join(DEFAULT_SPLITS)} have): set data.source.splits, "
+                             "e.g. '{train: mini_train, val: mini_val, test: mini_val}'")
+        self.split_names = dict(DEFAULT_SPLITS[version] if splits is None else splits)
         for split, name in self.split_names.items():
             if name not in CHALLENGE_SPLITS:
                 raise ValueError(f"data.source.splits.{split}={name!r} is not a challenge split "
@@ -257,9 +183,12 @@ class NuScenesSource(SkipReporting, SceneSource):
         self.radius = None if radius is None else float(radius)
         self.max_neighbors = None if max_neighbors is None else int(max_neighbors)
         self.heading = heading
+        # the frame's heading: the box yaw (never from motion), or estimated like the others
+        self.heading_min_dist = math.inf if heading == "annotation" else 0.5
         self.tokens_per_unit = int(tokens_per_unit)
         self.on_error = check_on_error(on_error)
         self.skip_report_dir = skip_report_dir
+        self.max_skip_fraction = check_skip_fraction(max_skip_fraction)
 
     @property
     def configs(self) -> dict[str, str]:
@@ -286,19 +215,34 @@ class NuScenesSource(SkipReporting, SceneSource):
         return tables, split_file
 
     def tokens(self, split: str) -> list[str]:
+        """The challenge tokens of `split`, as `get_prediction_challenge_split` lists them, less
+        those of scenes this version lacks (an error, or counted skips under on_error=skip)."""
         if split not in self.split_names:
             raise KeyError(f"nuScenes split {split!r} is not configured; data.source.splits has "
                            f"{sorted(self.split_names)}")
-        _, split_file = self._paths()
-        try:
-            table = json.loads(split_file.read_text())
-        except ValueError as err:
-            raise InputError(split_file, f"is not valid JSON ({err})", "Re-download it") from err
+        tables, split_file = self._paths()
         name = self.split_names[split]
-        if name not in table:
-            raise InputError(split_file, f"has no split {name!r} (it has {sorted(table)})",
-                             f"Set data.source.splits.{split} to one of those", field=name)
-        return [str(t) for t in table[name]]
+        listed = read_prediction_scenes(split_file)
+        known = scene_names(tables)
+        scenes = challenge_scenes(name)
+        missing = [s for s in scenes if listed.get(s) and s not in known]
+        rec = self._recorder(split)
+        for scene in missing:
+            def lacks(scene=scene):
+                raise InputError(
+                    tables / "scene.json", f"lacks scene {scene!r}, whose {len(listed[scene])} "
+                    f"tokens challenge split {name!r} takes from {split_file} ({len(missing)} of "
+                    f"the split's {len(scenes)} scenes are missing)",
+                    "Set data.source.version to the release holding them (v1.0-mini holds only "
+                    f"the mini_train / mini_val scenes), map data.source.splits.{split} to another "
+                    "challenge split, or set data.source.on_error=skip to leave them out (listed "
+                    "in the skip report)")
+            rec.run(f"{split_file} ({name}) scene {scene}", lacks)
+        rec.flush(f"scenes of {name}")
+        return [t for s in scenes if s not in missing for t in listed.get(s, [])]
+
+    def input_count(self, split: str) -> int:
+        return len(self.tokens(split))
 
     def work_units(self, split: str) -> list[tuple[str, ...]]:
         self._start_report(split)
@@ -322,9 +266,11 @@ class NuScenesSource(SkipReporting, SceneSource):
         return {
             "source": self.name, "reader_version": READER_VERSION, "split": split,
             "challenge_split": self.split_names.get(split), "version": self.version,
+            "challenge_scenes": scene_list_key(self.split_names.get(split)),
             "neighbor_categories": list(self.neighbor_categories), "radius": self.radius,
             "max_neighbors": self.max_neighbors, "heading": self.heading,
             "tokens_per_unit": self.tokens_per_unit, "on_error": self.on_error,
             "timing": [self.timing.dt, self.timing.t_hist, self.timing.t_fut],
-            "files": file_list_fingerprint([tables / f"{n}.json" for n in TABLES] + [split_file]),
+            "files": file_list_fingerprint([tables / f"{n}.json" for n in TABLES] + [split_file],
+                                           self.input_root()),
         }

@@ -15,6 +15,7 @@ from mfp.data.batch import AGENT_TYPES
 from mfp.data.cache import CacheError, build_cache
 from mfp.data.frames import to_global_frame
 from mfp.data.sources import argoverse as av1
+from mfp.data.sources import av1_csv
 from mfp.data.sources._inputs import InputError
 from mfp.data.sources.argoverse import ArgoverseSource, read_sequence
 
@@ -197,7 +198,8 @@ def test_skip_mode_counts_and_reports_every_malformed_file(tmp_path, caplog):
     write_csv(data / "1.csv", synthetic_rows())
     write_csv(data / "2.csv", synthetic_rows())
     src = ArgoverseSource(root=tmp_path, splits={"train": "train/data"}, on_error="skip",
-                          skip_report_dir=tmp_path / "skipped", files_per_unit=3)
+                          skip_report_dir=tmp_path / "skipped", files_per_unit=3,
+                          max_skip_fraction=1.0)  # 8 of 10 files are bad on purpose
     path = build_cache(src, "train", tmp_path / "cache", num_workers=2, progress=False)
     manifest = json.loads((path / "manifest.json").read_text())
     assert manifest["num_scenes"] == 2
@@ -231,7 +233,7 @@ def took_fast_path(path) -> bool:
     data = Path(path).read_bytes().replace(b"\r", b"")
     header, _, body = data.partition(b"\n")
     names = [h.strip() for h in header.decode().split(",")]
-    return av1._arrow_parse(str(path), body, names) is not None
+    return av1_csv._arrow_parse(str(path), body, names) is not None
 
 
 def parse_outcome(path, fast):
@@ -382,11 +384,14 @@ def test_malformed_errors_name_line_and_field_for_the_new_cases(tmp_path):
 def test_parsing_imports_no_pandas(sample_dir):
     """pyarrow's `to_numpy` and `pa.array` import pandas (~0.3 s in every worker); the parser
     uses neither."""
-    code = ("import sys; from mfp.data.sources.argoverse import read_sequence; "
+    # the answer is printed and the process leaves with os._exit: what is checked is the imports,
+    # not the interpreter's teardown of pyarrow's and torch's thread pools
+    code = ("import os, sys; from mfp.data.sources.argoverse import read_sequence; "
             f"read_sequence({str(sample_dir / 'data' / '2645.csv')!r}); "
-            "assert 'pyarrow' in sys.modules and 'pandas' not in sys.modules, 'pandas imported'")
-    subprocess.run([sys.executable, "-c", code], check=True,
-                   cwd=Path(__file__).resolve().parents[3])
+            "print('pyarrow' in sys.modules, 'pandas' in sys.modules, flush=True); os._exit(0)")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          cwd=Path(__file__).resolve().parents[3], timeout=120)
+    assert proc.stdout.split() == ["True", "False"], proc.stdout + proc.stderr
 
 
 def test_missing_root_and_split_name_the_layout_and_the_key(tmp_path):

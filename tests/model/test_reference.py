@@ -1,7 +1,7 @@
-"""Frozen outputs of MFPNet from before the issue-7 eager speed-ups (dropout skipped in eval,
-masks built once per forward, fused attention calls): the same weights must give the same
-predictions (within 1e-5) and every parameter / buffer name must still load strictly, so
-checkpoints trained on earlier code keep working.
+"""Frozen outputs of MFPNet, saved from an implementation without any of the eval-time
+shortcuts (dropout skipped in eval, shared masks, fused attention calls, packed projections):
+the same weights must give the same predictions (within 1e-5) and every parameter / buffer
+name must still load strictly, so checkpoints trained on earlier code keep working.
 
 `reference_outputs.pt` holds, per case: the MFPNet keyword arguments, its state_dict flattened
 into one tensor (names and shapes alongside; gate outputs and mix logits set away from their
@@ -83,3 +83,21 @@ def test_training_gradients_match_frozen_reference(name: str) -> None:
     assert list(params) == case["grad_names"]
     got = torch.cat([params[n].grad.reshape(-1) for n in case["grad_names"]])
     torch.testing.assert_close(got, case["grads_flat"], atol=1e-5, rtol=1e-4)
+
+
+@pytest.mark.parametrize("name", sorted(REFERENCE))
+def test_each_scene_alone_matches_its_row_of_the_batch(name: str) -> None:
+    """Batch 1 (the latency case) through the same packed / shared-mask paths: each reference
+    scene alone gives its frozen row (its padding agents and unobserved steps included)."""
+    case = REFERENCE[name]
+    net = MFPNet(**case["kwargs"])
+    net.load_state_dict(_state_dict(case), strict=True)
+    net.eval()
+    inputs = case["inputs"]
+    for i in range(inputs["hist"].shape[0]):
+        one = {k: v[i : i + 1] for k, v in inputs.items()}
+        with torch.inference_mode():
+            out = net(_batch(one))
+        for key, want in case["outputs"].items():
+            torch.testing.assert_close(out[key], want[i : i + 1], atol=1e-5, rtol=1e-5,
+                                       msg=f"{name}: scene {i} {key}")

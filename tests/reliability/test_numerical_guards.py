@@ -161,10 +161,10 @@ def test_gradients_nonfinite_below_loss_scale_one_are_the_models_failure(compose
 def test_nan_validation_metrics_say_the_model_diverged(compose_cfg, tmp_path, monkeypatch,
                                                        caplog):
     # weights that have become NaN: every validation prediction is NaN from epoch 1 on
-    real_build_module = mfp.run.build_module
+    real_build_module = mfp.build.build_module
 
-    def build_module(cfg, datamodule, net):
-        module = real_build_module(cfg, datamodule, net)
+    def build_module(cfg, datamodule, net, **kwargs):
+        module = real_build_module(cfg, datamodule, net, **kwargs)
         real_forward = module.net.forward
 
         def forward(batch):
@@ -176,7 +176,7 @@ def test_nan_validation_metrics_say_the_model_diverged(compose_cfg, tmp_path, mo
         module.net.forward = forward
         return module
 
-    monkeypatch.setattr(mfp.run, "build_module", build_module)
+    monkeypatch.setattr(mfp.build, "build_module", build_module)
     with pytest.raises(ModelDivergedError, match="diverged at epoch 1") as err:
         # the default callbacks: checkpoints, early stopping, and a plot at the last epoch
         run(compose_cfg(["trainer.max_epochs=2"]))

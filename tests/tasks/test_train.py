@@ -80,7 +80,7 @@ def test_resume_refuses_a_checkpoint_from_other_data(compose_cfg, tmp_path):
 
     out = tmp_path / "run"
     run(compose_cfg([], output=out))
-    with pytest.raises(CheckpointMismatchError, match="different 'train' cache"):
+    with pytest.raises(CheckpointMismatchError, match="different train and val data"):
         run(compose_cfg(["ckpt_path=last", "trainer.max_epochs=2",
                          "data.source.outlier_rate=0.1"], output=out))
 

@@ -20,6 +20,8 @@ eval_batch_size: 128
 num_workers: 0
 preprocess_workers: 4
 augment_rotation: false
+augment_mirror: 0.0          # P(mirror a training scene: y -> -y in the target frame), mfp/data/augment.py
+extra_targets: null          # +data/extra_targets=all: well-observed neighbours as extra training targets
 verify: full
 splits: {train: train, val: val, test: test, predict: test}
 convention: argoverse

@@ -18,6 +18,8 @@ eval_batch_size: 128
 num_workers: 0               # memory-mapped caches batch in the main process at >100k scenes/s
 preprocess_workers: 2
 augment_rotation: false
+augment_mirror: 0.0          # P(mirror a training scene: y -> -y in the target frame), mfp/data/augment.py
+extra_targets: null          # +data/extra_targets=all: well-observed neighbours as extra training targets
 verify: full
 # metric convention and modes: Argoverse-style evaluation (K = 6, best mode by endpoint)
 convention: argoverse

@@ -29,10 +29,12 @@ import lightning as L
 import torch
 from torch.utils.data import DataLoader
 
+from mfp.data.augment import RandomMirror, TrainingCollate
 from mfp.data.batch import SceneBatch, collate_scenes
 from mfp.data.cache import CachedScenes, build_cache, cache_dir, check_cache
 from mfp.data.corruption import Corruption
 from mfp.data.sources.base import SceneSource
+from mfp.data.targets import TargetExpansion
 
 log = logging.getLogger(__name__)
 
@@ -161,6 +163,10 @@ class TrajectoryDataModule(L.LightningDataModule):
         num_workers: DataLoader worker processes; also used for preprocessing.
         preprocess_workers: processes for building caches (defaults to num_workers).
         augment_rotation: rotate training scenes by a random angle (off by default).
+        augment_mirror: probability of mirroring a training scene across the target's heading
+            axis (`mfp.data.augment`; 0: off).
+        extra_targets: every sufficiently observed neighbour of a training scene also as a
+            target (`mfp.data.targets.TargetExpansion`; None: off). Never applied to val/test.
         splits: split name per stage role, e.g. {"train": "train", "val": "val", "test": "test",
             "predict": "test"} to predict on the test split.
         pin_memory: pin batches (useful with a GPU).
@@ -191,8 +197,12 @@ class TrajectoryDataModule(L.LightningDataModule):
                  main_metric: str | None = None, root: str | os.PathLike | None = None,
                  fold: str | None = None,
                  bucket_by_size: bool = True, seed: int = 0,
-                 corruption: Corruption | None = None, roles: Sequence[str] | None = None):
+                 corruption: Corruption | None = None, roles: Sequence[str] | None = None,
+                 augment_mirror: float = 0.0, extra_targets: TargetExpansion | None = None):
         super().__init__()
+        self.augment_mirror = float(augment_mirror)
+        self._mirror = RandomMirror(self.augment_mirror) if self.augment_mirror else None
+        self.extra_targets = None if extra_targets is None else extra_targets.follow(source)
         self.bucket_by_size = bool(bucket_by_size)
         self.seed = int(seed)
         self.root = None if root is None else str(root)
@@ -285,10 +295,16 @@ class TrajectoryDataModule(L.LightningDataModule):
             self.setup({"train": "fit", "val": "validate"}.get(role, role))
         return self.datasets[role]
 
+    def _train_collate(self):
+        """collate_scenes, then extra targets, mirror and rotation where configured."""
+        steps = [self.extra_targets, self._mirror, RandomRotation() if self.augment_rotation else None]
+        steps = [s for s in steps if s is not None]
+        return TrainingCollate(steps) if steps else collate_scenes
+
     def _loader(self, role: str, shuffle: bool) -> DataLoader:
         self.dataset(role)
         train = role == "train"
-        collate = RandomRotation() if (train and self.augment_rotation) else collate_scenes
+        collate = self._train_collate() if train else collate_scenes
         if not train and self.corruption is not None:
             collate = self.corruption  # evaluation under corrupted histories (eval.corruption)
         ds = self.datasets[role]

@@ -1,0 +1,65 @@
+"""Training-batch transforms beyond rotation: the mirror image, and the training collate that
+chains them.
+
+`mirror_batch` reflects whole scenes across the target's heading axis (y -> -y in the
+target-centric frame) for every agent at once: positions, velocities and futures. Traffic
+rules are not mirror-symmetric (right-hand traffic becomes left-hand), which is why it is off
+by default and a measured option rather than a given. A reflection is no rotation, so a mirrored
+scene has no global frame: `origin` and `heading` keep the original scene's values and
+predictions on mirrored scenes must not be mapped back to global coordinates (training only).
+
+`TrainingCollate` is the training loader's collate: `collate_scenes`, then each transform in
+order (the data module chains extra targets, mirror, rotation: re-centring needs the cached
+frame, and mirroring before rotating keeps the rotation uniform).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+
+import torch
+
+from mfp.data.batch import SceneBatch, collate_scenes
+
+
+def mirror_batch(batch: SceneBatch, flip: torch.Tensor) -> SceneBatch:
+    """Reflect scene i across its x axis where flip[i] (bool [B]): y, vy and future y negate.
+
+    Masks, agent types, origin and heading are unchanged; unflipped scenes are returned as they
+    were. Features past x, y, vx, vy (F > 4) are carried unchanged.
+    """
+    sign = torch.where(flip, -1.0, 1.0).to(batch.hist.dtype)
+    hist = batch.hist.clone()
+    hist[..., 1] = hist[..., 1] * sign.view(-1, 1, 1)
+    if hist.shape[-1] >= 4:
+        hist[..., 3] = hist[..., 3] * sign.view(-1, 1, 1)
+    fut = None
+    if batch.fut is not None:
+        fut = batch.fut.clone()
+        fut[..., 1] = fut[..., 1] * sign.view(-1, 1, 1).to(fut.dtype)
+    return batch.replace(hist=hist, fut=fut)
+
+
+class RandomMirror:
+    """Mirrors each scene of a batch with probability `p` (global torch RNG, as `RandomRotation`)."""
+
+    def __init__(self, p: float = 0.5):
+        if not 0.0 <= float(p) <= 1.0:
+            raise ValueError(f"data.augment_mirror must be a probability in [0, 1], got {p}")
+        self.p = float(p)
+
+    def __call__(self, batch: SceneBatch) -> SceneBatch:
+        return mirror_batch(batch, torch.rand(batch.batch_size) < self.p)
+
+
+class TrainingCollate:
+    """`collate_scenes`, then each batch transform in order (see the module docstring)."""
+
+    def __init__(self, transforms: Sequence[Callable[[SceneBatch], SceneBatch]]):
+        self.transforms = list(transforms)
+
+    def __call__(self, items) -> SceneBatch:
+        batch = collate_scenes(items)
+        for transform in self.transforms:
+            batch = transform(batch)
+        return batch

@@ -7,7 +7,10 @@
   velocities are finite differences of `fut` divided by `dt`; the first one starts from the
   frame origin, which is the target's current position in the target-centric frame.
 - **L_cls**: cross-entropy of the mode logits against the best mode, or, with
-  `soft_temperature`, against `softmax(-displacement / temperature)` over the modes.
+  `soft_temperature`, against `softmax(-displacement / temperature)` over the modes. With
+  `label_smoothing` = eps (not in the paper; off by default) the target is mixed with the uniform
+  distribution, `(1 - eps) q + eps / K`, as `torch.nn.functional.cross_entropy` does, so the
+  most probable mode's score is not pushed to certainty on scenes where several modes are close.
 - **L_patch** (`shared/method.md` section 2, PS loss): on the best mode, both trajectories are
   divided by a fixed per-axis `scale` and cut into patches along time; per patch and axis,
   `L_corr = 1 - Pearson`, `L_var = KL(softmax(gt patch) || softmax(pred patch))` (softmax is
@@ -129,9 +132,13 @@ def classification_loss(
     sample_mask: torch.Tensor,
     displacement: torch.Tensor | None = None,
     soft_temperature: float | None = None,
+    label_smoothing: float = 0.0,
 ) -> torch.Tensor:
     """Cross-entropy of `logits` [B, K] against the best mode `best` [B], over samples in
-    `sample_mask` [B]; with `soft_temperature`, the target is `softmax(-displacement / T)`."""
+    `sample_mask` [B]; with `soft_temperature`, the target is `softmax(-displacement / T)`;
+    `label_smoothing` eps mixes the target with the uniform one, `(1 - eps) q + eps / K`."""
+    if not 0.0 <= label_smoothing < 1.0:
+        raise ValueError(f"label_smoothing must be in [0, 1), got {label_smoothing!r}")
     logp = F.log_softmax(logits.float(), dim=-1)
     if soft_temperature is None:
         per = -logp.gather(1, best[:, None]).squeeze(1)
@@ -140,6 +147,8 @@ def classification_loss(
             raise ValueError("soft targets need the mode displacements and a positive temperature")
         q = torch.softmax(-displacement.detach().float() / soft_temperature, dim=-1)
         per = -(q * logp).sum(-1)
+    if label_smoothing:
+        per = (1.0 - label_smoothing) * per - label_smoothing * logp.mean(-1)
     m = sample_mask.to(per.dtype)
     return (per * m).sum() / m.sum().clamp_min(1.0)
 
@@ -261,6 +270,7 @@ class TrajectoryLoss(nn.Module):
         vel_weight: float = 1.0,
         dt: float | None = None,
         soft_temperature: float | None = None,
+        label_smoothing: float = 0.0,
         patch_len: int | None = None,
         patch_stride: int | None = None,
         patch_len_max: int = 24,
@@ -280,6 +290,9 @@ class TrajectoryLoss(nn.Module):
         self.alpha, self.beta, self.gamma = float(alpha), float(beta), float(gamma)
         self.reg_type, self.smooth_l1_beta, self.laplace_eps = reg_type, smooth_l1_beta, laplace_eps
         self.vel_weight, self.dt, self.soft_temperature = float(vel_weight), dt, soft_temperature
+        if not 0.0 <= float(label_smoothing) < 1.0:
+            raise ValueError(f"model.loss.label_smoothing must be in [0, 1), got {label_smoothing!r}")
+        self.label_smoothing = float(label_smoothing)
         self.patch_kwargs = dict(
             patch_len=patch_len, patch_stride=patch_stride, patch_len_max=patch_len_max,
             cover_tail=cover_tail, corr_eps=corr_eps, sigma_eps=sigma_eps,
@@ -334,7 +347,8 @@ class TrajectoryLoss(nn.Module):
         out: dict[str, torch.Tensor] = {}
         out.update(term(self.alpha, lambda: self._reg(output, fut, fut_mask, best)))
         out["cls"] = term(self.beta, lambda: classification_loss(
-            output["logits"], best, has_future, disp, self.soft_temperature))
+            output["logits"], best, has_future, disp, self.soft_temperature,
+            self.label_smoothing))
         out.update(term(self.gamma, lambda: patch_structural_loss(
             _gather_mode(traj, best), fut, fut_mask, self.scale, **self.patch_kwargs)))
         total = torch.zeros((), dtype=torch.float32, device=fut.device)

@@ -57,6 +57,9 @@ class RunRecord:
     git_revision: str | None = None             # `<sha>` or `<sha>-dirty`
     parameters: int | None = None               # of the network
     trainable_parameters: int | None = None
+    # experts the MoE frequency filter really uses: the configured count clamped to the non-DC
+    # frequency bins of T_h (nuScenes' T_h = 5: at most 2); None without that filter
+    filter_experts: int | None = None
     data: DataInfo = field(default_factory=DataInfo)
     cache_keys: dict[str, str] = field(default_factory=dict)   # {split: cache key}
     val: dict[str, float] = field(default_factory=dict)        # {"val/minFDE_6": ...}

@@ -387,3 +387,25 @@ def test_total_on_cuda_equals_cpu():
                           full_mask(4, 12).cuda())
     for name in want:
         torch.testing.assert_close(got[name].cpu(), want[name].detach(), rtol=1e-4, atol=1e-5)
+
+
+def test_label_smoothing_matches_torch_cross_entropy():
+    logits = torch.tensor([[0.3, -1.0, 2.0, 0.0], [1.0, 1.0, -2.0, 0.5]])
+    best = torch.tensor([2, 0])
+    got = classification_loss(logits, best, torch.tensor([True, True]), label_smoothing=0.1)
+    want = torch.nn.functional.cross_entropy(logits, best, label_smoothing=0.1)
+    assert math.isclose(float(got), float(want), rel_tol=1e-6)
+    assert float(got) > float(classification_loss(logits, best, torch.tensor([True, True])))
+
+
+def test_label_smoothing_keeps_the_scores_away_from_certainty():
+    """Smoothed, the loss is minimal at p(best) = 1 - eps + eps / K, not at p(best) = 1."""
+    eps, k = 0.2, 4
+    p_best = 1 - eps + eps / k
+    p = torch.full((1, k), (1 - p_best) / (k - 1))
+    p[0, 1] = p_best
+    logits = p.log().clone().requires_grad_()
+    classification_loss(logits, torch.tensor([1]), torch.tensor([True]), label_smoothing=eps).backward()
+    assert float(logits.grad.abs().max()) < 1e-6
+    with pytest.raises(ValueError, match="label_smoothing"):
+        TrajectoryLoss(label_smoothing=1.0)

@@ -29,7 +29,7 @@ verify: full
 splits: {train: train, val: val, test: test, predict: test}
 # Argoverse metric convention: K = 6, minADE of the best-endpoint mode, endpoint miss rate
 convention: argoverse
-ks: [6]
+ks: [1, 6]                    # Argoverse leaderboards report K = 1 (the most probable mode) beside K = 6
 num_modes: 6
 main_metric: val/minFDE_6
 seed: ${seed}                # training order (size-bucketed batches)

@@ -31,7 +31,7 @@ extra_targets: null          # +data/extra_targets=all: well-observed neighbours
 verify: full
 splits: {train: train, val: val, test: val, predict: val}
 convention: argoverse
-ks: [6]
+ks: [1, 6]                    # Argoverse leaderboards report K = 1 (the most probable mode) beside K = 6
 num_modes: 6
 main_metric: val/minFDE_6
 seed: ${seed}                # training order (size-bucketed batches)

@@ -25,7 +25,7 @@ extra_targets: null          # +data/extra_targets=all: well-observed neighbours
 verify: full
 splits: {train: train, val: val, test: test, predict: test}
 convention: argoverse
-ks: [6]
+ks: [1, 6]                    # Argoverse leaderboards report K = 1 (the most probable mode) beside K = 6
 num_modes: 6
 main_metric: val/minFDE_6
 seed: ${seed}                # training order (size-bucketed batches)

@@ -21,7 +21,9 @@ Open choices resolved (method.md section 1):
   gradient. They partition the non-DC bins 1..F-1 (`edges_k = 1 + floor(k (F-1) / N)`), because
   the mean is removed before and restored after the transform: a DC-only expert would carry
   nothing. N is therefore clamped to F - 1 (T_h = 5 gives F = 3 and at most 2 experts); with
-  no non-DC bin (T_h = 1) the filter is the identity.
+  no non-DC bin (T_h = 1) the filter is the identity. The paper does not say this happens, so
+  the filter logs a warning when it does, and `num_experts` is the effective count (the run
+  record's `filter_experts`).
 - Instance normalisation as in the FreqMoE reference (population variance + 1e-5, so T_h = 1 and
   constant series are safe). It makes the gate scale-invariant; because the mixing is linear,
   sigma cancels in the output, which is `mu + sum_i W_i P_i (E - mu)` with `P_i` the band-i
@@ -42,12 +44,15 @@ with Parseval's sigma^2 (`expert_gates`): the same function without four passes 
 
 from __future__ import annotations
 
+import logging
 import math
 
 import torch
 from torch import Tensor, nn
 
 from mfp.model.layers import MLP
+
+log = logging.getLogger(__name__)
 
 
 def fill_unobserved(hist: Tensor, hist_mask: Tensor) -> Tensor:
@@ -139,6 +144,10 @@ class MoEFrequencyFilter(nn.Module):
         self.register_buffer("parseval", weight / seq_len**2, persistent=False)
         self.register_buffer("ac", (1.0 - dc).unsqueeze(-1), persistent=False)
         self.num_experts = bands.shape[0]
+        if self.num_experts < num_experts:
+            log.warning("MoE frequency filter: %d experts configured, but T_h = %d steps have %d "
+                        "non-DC frequency bin(s), so %d single-band expert(s) are used",
+                        num_experts, seq_len, self.bins - 1, self.num_experts)
         self.gate = nn.Linear(self.bins, self.num_experts)
 
     def expert_gates(self, spectrum: Tensor) -> Tensor:

@@ -26,6 +26,7 @@ from mfp.config import ConfigError
 from mfp.data.datamodule import TrajectoryDataModule
 from mfp.lit import TrajectoryLitModule
 from mfp.losses import TrajectoryLoss
+from mfp.model.frequency import MoEFrequencyFilter
 from mfp.record import DataInfo, RunRecord
 
 log = logging.getLogger(__name__)
@@ -75,6 +76,8 @@ def _record_provenance(record: RunRecord, datamodule: TrajectoryDataModule, net:
     record.git_revision = run_info["git_revision"]
     record.parameters = sum(p.numel() for p in net.parameters())
     record.trainable_parameters = sum(p.numel() for p in net.parameters() if p.requires_grad)
+    record.filter_experts = next((int(m.num_experts) for m in net.modules()
+                                  if isinstance(m, MoEFrequencyFilter)), None)
     record.data = DataInfo(source=datamodule.source.name, convention=datamodule.convention,
                            ks=list(datamodule.ks), timing=dataclasses.asdict(datamodule.timing))
     record.cache_keys = dict(run_info["cache_keys"])

@@ -78,6 +78,6 @@ def test_av2_config_end_to_end(tmp_path):
     dm.setup("fit")
     batch = next(iter(dm.train_dataloader())).validate()
     assert batch.hist.shape[2:] == (50, 4) and batch.fut.shape[2] == 60
-    assert dm.convention == "argoverse" and dm.ks == [6]
+    assert dm.convention == "argoverse" and dm.ks == [1, 6]
     with pytest.raises(FileNotFoundError, match=r"no scenario_\*.parquet files under .*train"):
         Av2Source(root=FIXTURES / "av2").work_units("train")

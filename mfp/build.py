@@ -118,6 +118,7 @@ def build_module(cfg: DictConfig, datamodule: TrajectoryDataModule, net: nn.Modu
     module_cfg.pop("net"), module_cfg.pop("loss")
     cls = hydra.utils.get_class(module_cfg.pop("_target_"))
     return cls(net=net, loss=loss, convention=datamodule.convention, ks=list(datamodule.ks),
+               window_metrics=datamodule.window_metrics,
                skip_nonfinite=bool(cfg.trainer.get("skip_nonfinite", False)), **module_cfg)
 
 

@@ -23,7 +23,7 @@ from torch import nn
 from mfp.data.batch import AGENT_TYPES, MANEUVERS, SceneBatch
 from mfp.data.frames import to_global_frame_batch
 from mfp.losses import TrajectoryLoss
-from mfp.metrics.modules import build_metrics
+from mfp.metrics.modules import build_metrics, window_ids
 
 log = logging.getLogger(__name__)
 
@@ -80,6 +80,8 @@ class TrajectoryLitModule(L.LightningModule):
         min_lr_ratio: final LR as a fraction of `lr` after cosine decay.
         skip_nonfinite: skip (and count) steps with a non-finite loss instead of stopping.
         group_metrics: also report metrics per manoeuvre label and per target agent type.
+        window_metrics: also report Social-GAN's per-window best-of-K (`minADE_20_window`, ...;
+            the data config's `window_metrics`, on for ETH/UCY).
     """
 
     def __init__(
@@ -96,6 +98,7 @@ class TrajectoryLitModule(L.LightningModule):
         min_lr_ratio: float = 0.01,
         skip_nonfinite: bool = False,
         group_metrics: bool = True,
+        window_metrics: bool = False,
     ) -> None:
         super().__init__()
         self.save_hyperparameters(ignore=["net", "loss"], logger=False)
@@ -103,8 +106,10 @@ class TrajectoryLitModule(L.LightningModule):
         self.loss_fn = loss if loss is not None else TrajectoryLoss()
         # breakdowns by manoeuvre and by the target's agent type (metrics.json, dashboards, tables)
         groups = {"maneuver": MANEUVERS, "agent_type": AGENT_TYPES} if group_metrics else None
-        self.val_metrics = build_metrics(convention, ks, prefix="val/", groups=groups)
-        self.test_metrics = build_metrics(convention, ks, prefix="test/", groups=groups)
+        self.val_metrics = build_metrics(convention, ks, prefix="val/", groups=groups,
+                                         window_metrics=window_metrics)
+        self.test_metrics = build_metrics(convention, ks, prefix="test/", groups=groups,
+                                          window_metrics=window_metrics)
         self.skipped_steps = 0
         self._batch_ids: list[str] = []
         self._rng_to_restore: dict | None = None
@@ -186,9 +191,10 @@ class TrajectoryLitModule(L.LightningModule):
             return
         self._log_losses(stage, self._losses(batch, out), batch.batch_size)
         probs = out["logits"].float().softmax(-1)
+        window = window_ids(batch.scene_id) if self.hparams.window_metrics else None
         metrics.update(out["traj"].float(), batch.fut[:, 0].float(), probs=probs,
                        valid=batch.fut_mask[:, 0], maneuver=batch.maneuver,
-                       agent_type=batch.agent_type[:, 0])
+                       agent_type=batch.agent_type[:, 0], window=window)
 
     def validation_step(self, batch: SceneBatch, batch_idx: int) -> None:
         self._eval_step("val", batch, self.val_metrics)

@@ -26,9 +26,12 @@ augment_mirror: 0.0          # P(mirror a training scene: y -> -y in the target 
 extra_targets: null          # +data/extra_targets=all: well-observed neighbours as extra training targets
 verify: full
 splits: {train: train, val: val, test: test, predict: test}
-# best-of-20 ADE/FDE as the literature reports them: independent minima over the 20 samples
-# (Social-GAN's evaluate), which is the nuscenes convention's minADE/minFDE
+# best-of-20 ADE/FDE, two conventions. minADE_20 / minFDE_20: the minimum over the 20 modes per
+# target pedestrian (Trajectron++ / AgentFormer; the nuscenes convention's independent minima).
+# minADE_20_window / minFDE_20_window (window_metrics): Social-GAN's evaluate_model, the minimum
+# over samples of the errors summed over a window's pedestrians, divided by the pedestrians: stricter.
 convention: nuscenes
+window_metrics: true
 ks: [20]
 num_modes: 20
 main_metric: val/minADE_20

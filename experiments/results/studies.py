@@ -140,9 +140,16 @@ def corruption_tables(runs: list[Job], stage: str, digits: int) -> list[Table]:
     return out
 
 
+ETHUCY_CONVENTIONS = (
+    ("", "per pedestrian"),          # minADE_20: Trajectron++ / AgentFormer
+    ("_window", "per window"),       # minADE_20_window: Social-GAN's evaluate_model
+)
+
+
 def ethucy_table(blocks: Blocks, reference: dict, digits: int) -> list[Table]:
     """ETH/UCY best-of-K ADE/FDE per fold (the held-out scene: test split) beside the
-    published numbers of `reference_results.yaml`."""
+    published numbers of `reference_results.yaml`, ours in both best-of-K conventions (runs
+    written before the per-window metric existed show a dash there)."""
     ref = reference.get("ethucy") or {}
     folds = list(ref.get("folds") or ETHUCY_FOLDS)
     ours = {str(key[0]).removeprefix("ethucy_"): (key, rows) for key, rows in blocks.items()
@@ -156,15 +163,19 @@ def ethucy_table(blocks: Blocks, reference: dict, digits: int) -> list[Table]:
         cells = [f"{row['ade'][f]:.2f} / {row['fde'][f]:.2f}" for f in (*folds, "avg")]
         t.add([row["method"], *cells, row.get("source", "")])
     t.rule()
-    for name, label in (("ethucy", "mfp (ours)"), ("baseline_cv", "constant velocity (ours)")):
+    for (name, label), (suffix, convention) in (
+            (model, conv) for model in (("ethucy", "mfp (ours)"),
+                                        ("baseline_cv", "constant velocity (ours)"))
+            for conv in ETHUCY_CONVENTIONS):
         cells, ades, fdes, runs_note = [], [], [], []
         for f in folds:
             _, rows = ours.get(f, (None, {}))
             rs = rows.get(name, [])
-            a = aggregate(rs, "test", f"minADE_{k}")
-            fd = aggregate(rs, "test", f"minFDE_{k}")
+            a = aggregate(rs, "test", f"minADE_{k}{suffix}")
+            fd = aggregate(rs, "test", f"minFDE_{k}{suffix}")
             if a["mean"] is None or fd["mean"] is None:
-                cells.append(DASH if not rs else "failed")
+                # a run without the per-window metric predates it; failures show in the other row
+                cells.append(DASH if not rs or suffix else "failed")
                 continue
             ades.append(a["mean"])
             fdes.append(fd["mean"])
@@ -173,13 +184,16 @@ def ethucy_table(blocks: Blocks, reference: dict, digits: int) -> list[Table]:
         # the literature's AVG column: the mean over folds, printed only with every fold
         avg = (f"{np.mean(ades):.{digits - 1}f} / {np.mean(fdes):.{digits - 1}f}"
                if len(ades) == len(folds) else DASH)
-        t.add([f"{label} (`{name}`)", *cells, avg,
+        t.add([f"{label} (`{name}`){', ' + convention if suffix else ''}", *cells, avg,
                f"this repository, {min(runs_note) if runs_note else 0} run(s) per fold"])
     t.notes += [
         "Published rows are transcribed from the cited tables (experiments/reference_results.yaml); "
-        "ours are measured here, with the budget of the runs table. Best-of-20: the minimum over "
-        "20 predicted modes of the average / final displacement (mfp's nuScenes convention, "
-        "which is Social-GAN's evaluation).",
+        "ours are measured here, with the budget of the runs table. Best-of-20 in two "
+        "conventions: ours without a suffix take the minimum over the 20 modes per pedestrian "
+        "(`minADE_20`, as Trajectron++ and AgentFormer evaluate); `per window` rows take "
+        "Social-GAN's `evaluate_model` aggregation (`minADE_20_window`: the errors of a window's "
+        "pedestrians summed per sample, the minimum over samples, divided by the pedestrians), "
+        "which is never lower. Compare each published row with the convention its paper used.",
         "The published models train for hours on a GPU; ours trains for the budget stated in the "
         "runs table on 2 CPU cores, so the rows measure different budgets as well as models."]
     return [t]

@@ -173,6 +173,8 @@ class TrajectoryDataModule(L.LightningDataModule):
         verify: cache verification on prepare ("full" checksum or "size").
         convention: the data set's metric convention ("argoverse" or "nuscenes").
         ks: the K values metrics are reported for (e.g. [6], or [5, 10]).
+        window_metrics: also report Social-GAN's per-window best-of-K beside the per-target one
+            (ETH/UCY; `mfp.metrics.modules.WindowMinError`).
         num_modes: K the model predicts (at least max(ks)).
         main_metric: the metric checkpoints and sweeps select on, e.g. "val/minFDE_6".
         root: where a real data set lives on disk (`data.root=DIR`); the data configs hand it to
@@ -198,10 +200,12 @@ class TrajectoryDataModule(L.LightningDataModule):
                  fold: str | None = None,
                  bucket_by_size: bool = True, seed: int = 0,
                  corruption: Corruption | None = None, roles: Sequence[str] | None = None,
-                 augment_mirror: float = 0.0, extra_targets: TargetExpansion | None = None):
+                 augment_mirror: float = 0.0, extra_targets: TargetExpansion | None = None,
+                 window_metrics: bool = False):
         super().__init__()
         self.augment_mirror = float(augment_mirror)
         self._mirror = RandomMirror(self.augment_mirror) if self.augment_mirror else None
+        self.window_metrics = bool(window_metrics)
         self.extra_targets = None if extra_targets is None else extra_targets.follow(source)
         self.bucket_by_size = bool(bucket_by_size)
         self.seed = int(seed)

@@ -27,6 +27,12 @@ Shared rules, each checked against the official code:
   `np.flip(argsort(p))`, which puts the *higher* index first among equal probabilities; we keep
   the lower index first (as argoverse-api does). It only matters when probabilities tie exactly.
 
+- **Best-of-K on ETH/UCY, two conventions.** Trajectron++ and AgentFormer take the minimum per
+  target pedestrian (`min_ade(..., best_by="ade")`, `min_fde`: the nuScenes functions). Social-GAN's
+  `evaluate_model` takes it per window: the errors of a window's pedestrians are summed per
+  sample, the minimum over samples is taken, and the sum over windows is divided by the number
+  of pedestrians (`window_min_ade`, `window_min_fde`), which is never lower.
+
 `valid` (an mfp extension, not in the official evaluators, whose targets always have full
 futures): ADE averages over valid steps, FDE is taken at the last valid step, the max error is
 over valid steps, and samples without a valid step are left out of the mean (a batch with none
@@ -37,7 +43,8 @@ from __future__ import annotations
 
 import torch
 
-__all__ = ["min_ade", "min_fde", "miss_rate", "brier_min_fde", "brier_min_ade"]
+__all__ = ["min_ade", "min_fde", "miss_rate", "brier_min_fde", "brier_min_ade", "window_min_ade",
+           "window_min_fde"]
 
 
 def _check(pred: torch.Tensor, gt: torch.Tensor, k: int, probs: torch.Tensor | None) -> None:
@@ -227,3 +234,70 @@ def brier_min_ade(
 ) -> torch.Tensor:
     """brier-minADE_k = ADE of the min-FDE mode + (1 - p)^2 (Argoverse)."""
     return _mean(*_per_sample_brier(pred, probs, gt, k, "ade", valid))
+
+
+def _per_window_errors(
+    pred: torch.Tensor,
+    gt: torch.Tensor,
+    k: int,
+    of: str = "ade",
+    probs: torch.Tensor | None = None,
+    valid: torch.Tensor | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per target and joint sample: ADE or FDE [B, k'] of the top-k modes (their order is the
+    sample index), and which targets count [B]; the input of `_window_min_sum`."""
+    _check(pred, gt, k, probs)
+    if of not in ("ade", "fde"):
+        raise ValueError(f"of must be 'ade' or 'fde', got {of!r}")
+    chosen, _ = _top_k(pred, k, probs)
+    ade, fde, _, counts = _errors(chosen, gt, valid)
+    return (ade if of == "ade" else fde), counts
+
+
+def _window_min_sum(errors: torch.Tensor, window: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Social-GAN's per-window best-of-K (`evaluate_helper` of its `scripts/evaluate_model.py`):
+    per window, the errors of its targets are summed per sample and the minimum over samples is
+    taken. errors [N, K], window [N] (any integer ids) -> (minimum sums [W], targets [W])."""
+    if errors.ndim != 2 or tuple(window.shape) != (errors.shape[0],):
+        raise ValueError(f"expected errors [N, K] and window [N], got {tuple(errors.shape)} and "
+                         f"{tuple(window.shape)}")
+    ids, inverse = torch.unique(window, return_inverse=True)
+    sums = torch.zeros(len(ids), errors.shape[1], dtype=errors.dtype, device=errors.device)
+    sums.index_add_(0, inverse, errors)
+    counts = torch.zeros(len(ids), dtype=errors.dtype, device=errors.device)
+    counts.index_add_(0, inverse, torch.ones_like(errors[:, 0]))
+    return sums.amin(-1), counts
+
+
+def window_min_ade(
+    pred: torch.Tensor,
+    gt: torch.Tensor,
+    k: int,
+    window: torch.Tensor,
+    probs: torch.Tensor | None = None,
+    *,
+    valid: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """Social-GAN's best-of-k ADE: sum over windows of min over samples of the summed ADE of the
+    window's targets, divided by the number of targets. The j-th mode (the j-th most probable
+    with `probs`) of every target of a window is taken as one joint sample, as the j-th draw of
+    Social-GAN's generator is. Never below `min_ade(..., best_by="ade")`, the per-target minimum
+    (Trajectron++ / AgentFormer), and equal to it for windows of one target. window [B] ids."""
+    errors, counts = _per_window_errors(pred, gt, k, "ade", probs, valid)
+    best, n = _window_min_sum(errors[counts], window[counts])
+    return best.sum() / n.sum()
+
+
+def window_min_fde(
+    pred: torch.Tensor,
+    gt: torch.Tensor,
+    k: int,
+    window: torch.Tensor,
+    probs: torch.Tensor | None = None,
+    *,
+    valid: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """Social-GAN's best-of-k FDE, the per-window aggregation of `window_min_ade`."""
+    errors, counts = _per_window_errors(pred, gt, k, "fde", probs, valid)
+    best, n = _window_min_sum(errors[counts], window[counts])
+    return best.sum() / n.sum()

@@ -18,6 +18,7 @@ would silently report one metric's value under the other's name from then on.
 
 from __future__ import annotations
 
+import hashlib
 from abc import abstractmethod
 from collections.abc import Callable, Mapping, Sequence
 from functools import partial
@@ -34,6 +35,8 @@ __all__ = [
     "BrierMinFDE",
     "BrierMinADE",
     "GroupedMetric",
+    "WindowMinError",
+    "window_ids",
     "build_metrics",
 ]
 
@@ -189,6 +192,65 @@ class GroupedMetric(Metric):
         }
 
 
+def window_ids(scene_ids: Sequence[str]) -> torch.Tensor:
+    """[B] int64 id of each scene's window: the scene id up to its last '/' (ETH/UCY's
+    `<file>/<frame>/<pedestrian>` gives `<file>/<frame>`; an id without '/' is its own window).
+    A 64-bit hash of that text, so windows split over batches and ranks meet again; two distinct
+    windows share an id with probability ~N^2 / 2^64 (below 1e-10 for millions of windows)."""
+    def one(sid: str) -> int:
+        key = sid.rsplit("/", 1)[0].encode()
+        return int.from_bytes(hashlib.blake2b(key, digest_size=8).digest(), "little", signed=True)
+
+    return torch.tensor([one(str(s)) for s in scene_ids], dtype=torch.long)
+
+
+class WindowMinError(Metric):
+    """Social-GAN's per-window best-of-k ADE or FDE (`functional.window_min_ade`/`_fde`).
+
+    The per-target errors of every joint sample and the targets' window ids are kept until
+    `compute` (cat states, gathered across DDP ranks), because a window's targets may arrive in
+    different batches. `update(pred, gt, probs=None, valid=None, window=ids)`; an update without
+    `window` (a batch without window labels) changes nothing.
+    """
+
+    is_differentiable = False
+    higher_is_better = False
+    full_state_update = False
+
+    def __init__(self, k: int, of: str = "ade", **kwargs) -> None:
+        super().__init__(**kwargs)
+        self.k, self.of = int(k), of
+        self.add_state("errors", default=[], dist_reduce_fx="cat")
+        self.add_state("windows", default=[], dist_reduce_fx="cat")
+
+    def update(
+        self,
+        pred: torch.Tensor,
+        gt: torch.Tensor,
+        probs: torch.Tensor | None = None,
+        valid: torch.Tensor | None = None,
+        window: torch.Tensor | None = None,
+    ) -> None:
+        if window is None:
+            return
+        errors, counts = F._per_window_errors(pred.detach(), gt.detach(), self.k, self.of, probs,
+                                              valid)
+        window = window.to(device=errors.device, dtype=torch.long).reshape(-1)
+        if window.shape[0] != errors.shape[0]:
+            raise ValueError(f"window must have one id per sample ({errors.shape[0]}), got shape "
+                             f"{tuple(window.shape)}")
+        self.errors.append(errors[counts].to(torch.float64))
+        self.windows.append(window[counts])
+
+    def compute(self) -> torch.Tensor:
+        errors = self.errors if isinstance(self.errors, torch.Tensor) else (
+            torch.cat(self.errors) if self.errors else torch.zeros(0, 1, dtype=torch.float64))
+        windows = self.windows if isinstance(self.windows, torch.Tensor) else (
+            torch.cat(self.windows) if self.windows else torch.zeros(0, dtype=torch.long))
+        best, n = F._window_min_sum(errors, windows)
+        return (best.sum() / n.sum()).to(torch.get_default_dtype())
+
+
 CONVENTIONS = ("argoverse", "nuscenes")
 
 
@@ -218,6 +280,7 @@ def build_metrics(
     ks: Sequence[int],
     prefix: str = "",
     groups: Sequence[str] | Mapping[str, Sequence[str]] | None = None,
+    window_metrics: bool = False,
 ) -> MetricCollection:
     """The metric set of a dataset convention, named like `{prefix}minFDE_6`.
 
@@ -232,6 +295,9 @@ def build_metrics(
     mapping from update keyword to names, e.g. `{"maneuver": MANEUVERS, "agent_type":
     AGENT_TYPES}` fed by `update(..., maneuver=m, agent_type=t)`. Names must not repeat across
     the label sets, since they share one flat namespace (`val/minFDE_6/pedestrian`).
+    With `window_metrics`, also Social-GAN's per-window best-of-k, `minADE_{k}_window` and
+    `minFDE_{k}_window` (`WindowMinError`), fed by `update(..., window=window_ids(scene_ids))`;
+    `minADE_k` / `minFDE_k` stay the per-target minima of the convention.
     Call as `metrics.update(traj, gt, probs=probs, valid=valid, group=labels)`.
     """
     if not ks:
@@ -243,6 +309,10 @@ def build_metrics(
     if len(names) != len(set(names)):
         raise ValueError(f"group names repeat across label sets {label_sets}; they would "
                          "overwrite each other's breakdowns")
+    if window_metrics:
+        for k in ks:
+            for of, name in (("ade", "minADE"), ("fde", "minFDE")):
+                members[f"{name}_{int(k)}_window"] = WindowMinError(int(k), of)
     for label, group_names in label_sets.items():
         for name, make in makers.items():
             members[f"{name}_by_{label}"] = GroupedMetric(make().per_sample_fn(), name,

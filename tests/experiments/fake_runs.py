@@ -139,14 +139,20 @@ def make_logs(root: Path) -> Path:
     return root / "logs"
 
 
-def eth_logs(root: Path, folds=("eth", "hotel", "univ", "zara1", "zara2")) -> Path:
+def eth_logs(root: Path, folds=("eth", "hotel", "univ", "zara1", "zara2"),
+             window=True) -> Path:
     """One ETH/UCY run of the full model (base 0.1 * fold number) and of the CV baseline
-    (base 0.5) per fold."""
+    (base 0.5) per fold; with `window`, also Social-GAN's per-window best-of-20 on the test
+    split at 1.1 times the per-pedestrian values."""
     for i, fold in enumerate(folds):
         for name, base in (("ethucy", 0.1 * (i + 1)), ("baseline_cv", 0.5)):
-            make_job(root, f"{fold}_{name}", name, 1, base,
-                     data={**ETH, "source": f"ethucy_{fold}"},
-                     parameters=0 if name == "baseline_cv" else 460937)
+            d = make_job(root, f"{fold}_{name}", name, 1, base,
+                         data={**ETH, "source": f"ethucy_{fold}"},
+                         parameters=0 if name == "baseline_cv" else 460937)
+            if window:
+                test = stage_metrics("test", [20], base * 1.05)
+                edit_job(d, metrics_update={"test": {
+                    f"test/{m}_20_window": 1.1 * test[f"test/{m}_20"] for m in ("minADE", "minFDE")}})
     return root
 
 

@@ -30,8 +30,18 @@ def test_ethucy_table_sets_each_fold_beside_the_published_numbers(paper, tmp_pat
     ours = row_of(eth, "mfp (ours) (`ethucy`)")
     assert ours[1] == "0.03 / 0.07" and ours[6] == "0.09 / 0.20"
     assert ours[7] == "this repository, 1 run(s) per fold"
+    # Social-GAN's per-window aggregation beside it (1.1 times the per-pedestrian values here)
+    window = row_of(eth, "mfp (ours) (`ethucy`), per window")
+    assert window[1] == "0.03 / 0.07" and window[6] == "0.10 / 0.22"
+    assert row_of(eth, "constant velocity (ours) (`baseline_cv`), per window")[6] == "0.17 / 0.36"
     assert "ethucy" not in tabs["table1"]  # no fold is a nuScenes row of Table 1
     assert "other" not in tabs
+
+
+def test_runs_without_the_window_metric_show_a_dash(paper, tmp_path):
+    eth = build_tables(collect_runs(eth_logs(tmp_path, window=False)), paper)["ethucy"]
+    assert row_of(eth, "mfp (ours) (`ethucy`)")[6] == "0.09 / 0.20"
+    assert row_of(eth, "mfp (ours) (`ethucy`), per window")[1:7] == ["—"] * 6
 
 
 def test_ethucy_average_needs_every_fold(paper, tmp_path):

@@ -41,9 +41,10 @@ def close(value: torch.Tensor, expected: float) -> bool:
     return value.ndim == 0 and math.isclose(float(value), expected, abs_tol=1e-12)
 
 
-def test_public_api_is_exactly_the_five_functions():
+def test_public_api_is_exactly_the_metric_functions():
     assert sorted(F.__all__) == sorted(
-        ["min_ade", "min_fde", "miss_rate", "brier_min_fde", "brier_min_ade"])
+        ["min_ade", "min_fde", "miss_rate", "brier_min_fde", "brier_min_ade", "window_min_ade",
+         "window_min_fde"])
 
 
 def test_functional_imports_only_torch():

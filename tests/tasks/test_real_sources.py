@@ -67,6 +67,19 @@ def test_nuscenes_mini_trains_and_evaluates_with_the_version_alone(compose_cfg, 
     assert e["val"] == m["val"] and e["test"] == m["test"]
 
 
+def test_nuscenes_k5_preset_trains_five_modes_and_records_the_expert_reduction(compose_cfg,
+                                                                               tmp_path, caplog):
+    with caplog.at_level("WARNING", logger="mfp.model.frequency"):
+        run(compose_cfg(NUSCENES + ["+experiment=nuscenes_k5"] + FAST))
+    m = metrics(tmp_path / "run")
+    assert "val/minADE_5" in m["val"] and "val/minADE_10" not in m["val"]
+    # T_h = 5 has two non-DC frequency bins: the 3 configured experts become 2, said out loud
+    assert m["filter_experts"] == 2
+    assert any("3 experts configured" in r.getMessage() for r in caplog.records)
+    ckpt_free = compose_cfg(NUSCENES + ["+experiment=nuscenes_k5"])
+    assert ckpt_free.data.num_modes == 5 and ckpt_free.data.main_metric == "val/minADE_5"
+
+
 def test_nuscenes_mini_predict_submits_every_mini_val_token_in_the_global_frame(compose_cfg,
                                                                                  tmp_path):
     from mfp.data.sources.nuscenes import NuScenesSource
@@ -101,3 +114,6 @@ def test_ethucy_trains_on_a_real_fold(compose_cfg, tmp_path):
     assert "val/minADE_20" in val and "val/minADE_20/pedestrian" in val
     assert "val/minADE_20/vehicle" not in val
     assert any(f"val/minADE_20/{m}" in val for m in ("straight", "left_turn", "right_turn", "stationary"))
+    # Social-GAN's per-window best-of-20 beside the per-pedestrian one, and never below it
+    assert val["val/minADE_20_window"] >= val["val/minADE_20"] - 1e-6
+    assert val["val/minFDE_20_window"] >= val["val/minFDE_20"] - 1e-6

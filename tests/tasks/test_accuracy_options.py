@@ -1,0 +1,35 @@
+"""The accuracy options, each one override, end to end through the real configs on tiny data:
+extra targets, mirror, label smoothing and EMA together; the 10 Hz filter keeps its experts."""
+
+import json
+
+import pytest
+import torch
+
+from mfp.run import run
+
+OPTIONS = ["+data/extra_targets=all", "data.extra_targets.max_per_scene=2", "data.augment_mirror=0.5",
+           "model.loss.label_smoothing=0.1", "+callbacks/ema=default", "callbacks.ema.decay=0.9",
+           "callbacks.plot_val_scenes=null", "callbacks.early_stopping=null"]
+
+
+def metrics(path):
+    return json.loads((path / "metrics.json").read_text())
+
+
+def test_every_option_trains_and_evaluation_uses_the_averaged_weights(compose_cfg, tmp_path):
+    cfg = compose_cfg(OPTIONS + ["trainer.max_epochs=2"])
+    assert cfg.data.extra_targets.max_per_scene == 2 and cfg.model.loss.label_smoothing == 0.1
+    run(cfg)
+    m = metrics(tmp_path / "run")
+    assert m["status"] == "ok" and torch.isfinite(torch.tensor(m["val"]["val/minFDE_6"]))
+    assert m["filter_experts"] == 3  # T_h = 20: every configured expert has its band
+    best = torch.load(m["best_checkpoint"], map_location="cpu", weights_only=True)
+    # the checkpoint's weights are the moving average; the raw ones ride along for resuming
+    raw, averaged = best["current_model_state"], best["state_dict"]
+    assert raw.keys() == averaged.keys()
+    assert any(not torch.equal(raw[k], averaged[k]) for k in raw if raw[k].is_floating_point())
+    # evaluating the checkpoint (averaged weights) reproduces the run's validation metrics
+    run(compose_cfg(OPTIONS + ["task=eval", f"ckpt_path={m['best_checkpoint']}"],
+                    output=tmp_path / "eval"))
+    assert metrics(tmp_path / "eval")["val"] == pytest.approx(m["val"])

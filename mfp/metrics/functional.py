@@ -269,6 +269,12 @@ def _window_min_sum(errors: torch.Tensor, window: torch.Tensor) -> tuple[torch.T
     return sums.amin(-1), counts
 
 
+def _window_mean(pred, gt, k, window, of, probs, valid) -> torch.Tensor:
+    errors, counts = _per_window_errors(pred, gt, k, of, probs, valid)
+    best, n = _window_min_sum(errors[counts], window[counts])
+    return best.sum() / n.sum()
+
+
 def window_min_ade(
     pred: torch.Tensor,
     gt: torch.Tensor,
@@ -283,9 +289,7 @@ def window_min_ade(
     with `probs`) of every target of a window is taken as one joint sample, as the j-th draw of
     Social-GAN's generator is. Never below `min_ade(..., best_by="ade")`, the per-target minimum
     (Trajectron++ / AgentFormer), and equal to it for windows of one target. window [B] ids."""
-    errors, counts = _per_window_errors(pred, gt, k, "ade", probs, valid)
-    best, n = _window_min_sum(errors[counts], window[counts])
-    return best.sum() / n.sum()
+    return _window_mean(pred, gt, k, window, "ade", probs, valid)
 
 
 def window_min_fde(
@@ -298,6 +302,4 @@ def window_min_fde(
     valid: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """Social-GAN's best-of-k FDE, the per-window aggregation of `window_min_ade`."""
-    errors, counts = _per_window_errors(pred, gt, k, "fde", probs, valid)
-    best, n = _window_min_sum(errors[counts], window[counts])
-    return best.sum() / n.sum()
+    return _window_mean(pred, gt, k, window, "fde", probs, valid)

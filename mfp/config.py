@@ -187,6 +187,9 @@ RANGES: dict[str, Range] = {
     "data.num_workers": _count(0),
     "data.preprocess_workers": _count(0, nullable=True),
     "data.num_modes": _count(nullable=True),
+    "data.augment_mirror": _fraction(why="the probability of mirroring a training scene"),
+    "data.extra_targets.min_hist": _count(nullable=True),
+    "data.extra_targets.max_per_scene": _count(nullable=True),
     "trainer.max_epochs": _count(why="the learning-rate schedule needs a finite length, so "
                                      "Lightning's -1 (train forever) is not supported"),
     "trainer.min_epochs": _count(0, nullable=True),
@@ -218,6 +221,7 @@ RANGES: dict[str, Range] = {
     "model.loss.alpha": Range(low=0.0, integer=False),
     "model.loss.beta": Range(low=0.0, integer=False),
     "model.loss.gamma": Range(low=0.0, integer=False),
+    "model.loss.label_smoothing": _fraction(high_open=True),
     "model.loss.patch_len": _count(nullable=True),
     "model.loss.patch_stride": _count(nullable=True),
     "eval.corruption.outlier_rate": _fraction(),

@@ -88,6 +88,7 @@ def test_bad_value_fails_naming_the_key():
     "model.net.dropout=1.0", "model.net.heads=0", "model.net.patch_len=0",
     "model.net.in_features=1", "eval.corruption.outlier_rate=1.5",
     "eval.corruption.noise_std=-1", "plot.num_scenes=0", "trainer.gradient_clip_val=-1",
+    "data.augment_mirror=1.5", "model.loss.label_smoothing=1.0",
 ])
 def test_an_out_of_range_value_fails_at_compose_naming_it(override):
     with pytest.raises(ConfigError, match=override.replace(".", r"\.")):
@@ -97,7 +98,7 @@ def test_an_out_of_range_value_fails_at_compose_naming_it(override):
 @pytest.mark.parametrize("override", [
     "model.net.dropout=0.0", "model.min_lr_ratio=1.0", "model.warmup_ratio=0.0", "seed=0",
     "trainer.gradient_clip_val=null", "data.eval_batch_size=null", "model.net.social_layers=0",
-    "eval.corruption.outlier_rate=1.0", "trainer.max_epochs=1",
+    "eval.corruption.outlier_rate=1.0", "trainer.max_epochs=1", "data.augment_mirror=1.0",
 ])
 def test_values_at_the_edge_of_their_range_are_accepted(override):
     compose_config([override])
@@ -134,3 +135,9 @@ def test_the_default_config_builds_the_network_mfpnet_defaults_to():
 
 def test_wandb_is_offline_by_default():
     assert compose_config(["logger=wandb"]).logger.wandb.offline is True
+
+
+def test_extra_targets_settings_are_checked_once_switched_on():
+    compose_config(["+data/extra_targets=all", "data.extra_targets.max_per_scene=null"])
+    with pytest.raises(ConfigError, match=r"data\.extra_targets\.max_per_scene=0"):
+        compose_config(["+data/extra_targets=all", "data.extra_targets.max_per_scene=0"])

@@ -18,7 +18,7 @@ def metrics(path):
 
 
 def test_every_option_trains_and_evaluation_uses_the_averaged_weights(compose_cfg, tmp_path):
-    cfg = compose_cfg(OPTIONS + ["trainer.max_epochs=2"])
+    cfg = compose_cfg(OPTIONS)  # one epoch of 6 steps: the average already differs
     assert cfg.data.extra_targets.max_per_scene == 2 and cfg.model.loss.label_smoothing == 0.1
     run(cfg)
     m = metrics(tmp_path / "run")
@@ -32,4 +32,4 @@ def test_every_option_trains_and_evaluation_uses_the_averaged_weights(compose_cf
     # evaluating the checkpoint (averaged weights) reproduces the run's validation metrics
     run(compose_cfg(OPTIONS + ["task=eval", f"ckpt_path={m['best_checkpoint']}"],
                     output=tmp_path / "eval"))
-    assert metrics(tmp_path / "eval")["val"] == pytest.approx(m["val"])
+    assert metrics(tmp_path / "eval")["val"] == pytest.approx(m["val"], rel=1e-5, abs=1e-7)

@@ -37,6 +37,10 @@ plot:                  # task=plot (mfp/viz.py): a grid and one PNG per scene, b
 runtime:               # process settings applied before any task (mfp/runtime.py)
   tune_malloc: true      # glibc keeps freed tensors for reuse: no page faults per batch (mfp/runtime.py)
 export:                # task=export (mfp/export.py): formats and the parity tolerance vs eager
-  formats: [onnx, torchscript, export]
+  formats: [onnx, torchscript, export, aoti]   # aoti: model.aoti.pt2, needs a C++ compiler (else skipped)
   atol: 1.0e-4
   opset: 18
+  aoti:                  # inductor options of the AOTInductor compile (mfp.export.aoti_options)
+    freezing: true         # weights folded as constants, linears prepacked for oneDNN (inference only)
+    max_autotune: false    # benchmark GEMM templates per shape (slower compile)
+    threads: null          # OpenMP threads compiled into the kernels (null: this process's torch threads)

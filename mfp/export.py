@@ -1,4 +1,5 @@
-"""Deployable exports of a trained network (`task=export`): ONNX, TorchScript and torch.export.
+"""Deployable exports of a trained network (`task=export`): ONNX, TorchScript, torch.export and
+an AOTInductor package.
 
 The network's input is a `SceneBatch`; exported graphs take its four model-relevant tensors
 instead (`TensorInputs`) and return `(traj, vel, logits)`:
@@ -12,18 +13,31 @@ Batch (B) and agent (A) axes are dynamic in every file. `run_export` writes
     model.ts          TorchScript (torch.jit.trace; the forward has no data-dependent control
                       flow, so the trace is the whole program)
     model.pt2         torch.export program (torch.export.load(...).module())
+    model.aoti.pt2    AOTInductor package: the same torch.export program compiled ahead of time
+                      to a C++ shared library (needs a C++ compiler to build, only torch to run:
+                      `AotiRunner(path)`)
     export.json       the parity report: max |exported - eager| per output and file, on padded
                       batches of real scenes of a shape different from the one traced
 
 and fails (`ExportParityError`) when a file differs from eager by more than `export.atol`.
 `onnx` / `onnxruntime` / `onnxscript` are the optional extra `export` (`pip install -e .[export]`);
-without them ONNX is reported as skipped with the reason. `run_export` takes a built network and
-scenes; building them from a config is `mfp.tasks.export`'s job.
+without them ONNX is reported as skipped with the reason, and so is AOTInductor without a C++
+compiler (`aoti_available`). `run_export` takes a built network and scenes; building them from a
+config is `mfp.tasks.export`'s job.
+
+AOTInductor notes. The package's kernels are OpenMP loops with the thread count fixed at compile
+time (`export.aoti.threads`, recorded in the package's metadata with the input signature, which
+`AotiRunner` checks every batch against: a wrong shape would otherwise reach unchecked C++).
+Before the compile, arg-reductions over byte tensors (`argmax` of a uint8 mask) are widened to
+int32: inductor's vectorised CPU argmax (torch 2.13, AVX-512) pairs a 64-lane byte vector with
+16 lanes of indices and reads indices past them, so a padded batch could get an index out of
+range and abort the process; on int32 the lanes match and the result is the same.
 """
 
 from __future__ import annotations
 
 import json
+import os
 import time
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -36,12 +50,23 @@ from mfp.data.batch import Scene, SceneBatch, collate_scenes
 INPUT_NAMES = ("hist", "hist_mask", "agent_mask", "agent_type")
 # scenes in the batch the exporters trace: two, so no size-1 axis gets specialised
 EXAMPLE_SCENES = 2
-FORMATS = ("onnx", "torchscript", "export")  # run_export's files: model.onnx, model.ts, model.pt2
+# run_export's files: model.onnx, model.ts, model.pt2, model.aoti.pt2
+FORMATS = ("onnx", "torchscript", "export", "aoti")
+AOTI_FILE = "model.aoti.pt2"
 OUTPUT_NAMES = ("traj", "vel", "logits")
 
 
 class ExportParityError(RuntimeError):
     """An exported file disagrees with the eager network by more than the tolerance."""
+
+
+class AotiUnavailableError(RuntimeError):
+    """AOTInductor cannot compile here (no working C++ compiler)."""
+
+
+class AotiPackageError(RuntimeError):
+    """A file that is not a loadable AOTInductor package of an mfp network, or a batch that does
+    not fit the package's input signature."""
 
 
 class TensorInputs(nn.Module):
@@ -106,6 +131,81 @@ def export_onnx(net: nn.Module, example: SceneBatch, path: str | Path, opset: in
             output_names=list(OUTPUT_NAMES), opset_version=opset, optimize=True, verbose=False,
         )
     onnx_program.save(str(path))
+    return path
+
+
+def aoti_available() -> str | None:
+    """None when AOTInductor can compile here, else the reason it cannot (with the fix)."""
+    from torch._inductor import config, exc
+    from torch._inductor.cpp_builder import get_cpp_compiler
+
+    try:
+        get_cpp_compiler()
+    except exc.InvalidCxxCompiler as err:
+        return (f"AOTInductor needs a C++ compiler ({err}): install one (apt-get install g++) or "
+                f"point the CXX environment variable at one; searched {config.cpp.cxx}")
+    return None
+
+
+def aoti_options(freezing: bool, max_autotune: bool, threads: int | None) -> dict:
+    """Inductor options of an AOTInductor compile (the C++ wrapper is implied by AOTI):
+
+    - `freezing`: weights become constants, so inductor folds them and prepacks the linears
+      for oneDNN with bias / pointwise post-ops fused (the package is inference only anyway).
+    - `max_autotune`: benchmark GEMM templates against the library kernels per shape.
+    - `threads`: OpenMP threads compiled into every kernel (None: `torch.get_num_threads()`).
+    """
+    return {"freezing": bool(freezing), "max_autotune": bool(max_autotune),
+            "cpp.threads": int(threads) if threads else torch.get_num_threads()}
+
+
+def _widened(arg_reduction):
+    """`arg_reduction` (aten.argmax / argmin) computed on int32 where the input has one byte per
+    element (module docstring: the vectorised byte kernel reads past its indices)."""
+    def run(x: Tensor, dim: int | None = None, keepdim: bool = False) -> Tensor:
+        if x.dtype not in (torch.uint8, torch.int8, torch.bool):
+            return NotImplemented  # the operator as it is
+        return arg_reduction(x.to(torch.int32), dim, keepdim)
+    return run
+
+
+def _signature(example: SceneBatch) -> dict:
+    """Dtype and fixed trailing sizes per input: what a package can check a batch against."""
+    return {name: {"dtype": str(t.dtype).removeprefix("torch."), "trailing": list(t.shape[2:])}
+            for name, t in zip(INPUT_NAMES, batch_inputs(example))}
+
+
+def export_aoti(net: nn.Module, example: SceneBatch, path: str | Path, options: Mapping,
+                program: torch.export.ExportedProgram | None = None) -> Path:
+    """Compile `net` (from `program` when already traced) into an AOTInductor package at `path`
+    (written to a temporary name and renamed, so a crash never leaves a half-written package).
+
+    options: inductor options, e.g. `aoti_options(...)`. Raises AotiUnavailableError without a
+    C++ compiler (before the trace, which costs seconds).
+    """
+    if (reason := aoti_available()) is not None:
+        raise AotiUnavailableError(reason)
+    path = Path(path)
+    if path.suffix != ".pt2":
+        raise ValueError(f"{path}: an AOTInductor package must end in .pt2")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    program = program if program is not None else trace_program(net, example)
+    aten = torch.ops.aten
+    program = program.run_decompositions({aten.argmax.default: _widened(aten.argmax.default),
+                                          aten.argmin.default: _widened(aten.argmin.default)})
+    configs = dict(options)
+    threads = int(configs.get("cpp.threads", -1))
+    metadata = {"mfp.inputs": json.dumps(_signature(example)), "mfp.torch": torch.__version__,
+                "mfp.threads": str(threads if threads > 0 else torch.get_num_threads())}
+    configs["aot_inductor.metadata"] = metadata
+    tmp = path.with_name(f".{path.stem}.{os.getpid()}.pt2")
+    try:
+        with torch.no_grad():
+            torch._inductor.aoti_compile_and_package(program, package_path=str(tmp),
+                                                     inductor_configs=configs)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
     return path
 
 
@@ -178,6 +278,50 @@ class ModuleRunner:
         return dict(zip(OUTPUT_NAMES, outs))
 
 
+class AotiRunner:
+    """Runs an AOTInductor package (`export_aoti`) on `SceneBatch`es; needs only torch (no
+    compiler, no config, no network code).
+
+    Each batch is checked against the input signature stored in the package (dtypes, T_h, F):
+    the compiled code does not check its inputs. `threads`: the OpenMP threads compiled into the
+    kernels; `metadata`: the package's metadata (torch version it was built with, ...).
+    """
+
+    def __init__(self, path: str | Path) -> None:
+        path = Path(path)
+        fix = "rebuild it: python -m mfp.run task=export export.formats=[aoti] ckpt_path=..."
+        if not path.is_file():
+            raise AotiPackageError(f"{path}: no such AOTInductor package; {fix}")
+        try:
+            model = torch._inductor.aoti_load_package(str(path))
+            self.metadata = dict(model.get_metadata())
+        except Exception as err:  # the loader raises bare RuntimeErrors from C++
+            raise AotiPackageError(f"{path} is not a loadable AOTInductor package "
+                                   f"({str(err).splitlines()[0][:300]}); {fix}") from err
+        if "mfp.inputs" not in self.metadata:
+            raise AotiPackageError(f"{path}: an AOTInductor package without mfp's input "
+                                   f"signature (not written by mfp.export); {fix}")
+        self.path = path
+        self.signature = json.loads(self.metadata["mfp.inputs"])
+        self.threads = int(self.metadata["mfp.threads"])
+        self._run = model.loader.boxed_run  # flat tensors in and out: no pytree work per call
+
+    def check(self, inputs: Sequence[Tensor]) -> None:
+        for name, t in zip(INPUT_NAMES, inputs):
+            want = self.signature[name]
+            if str(t.dtype).removeprefix("torch.") != want["dtype"] or \
+                    list(t.shape[2:]) != want["trailing"] or t.device.type != "cpu":
+                raise AotiPackageError(
+                    f"{self.path}: input {name} is {t.dtype} {list(t.shape)} on {t.device}; the "
+                    f"package takes {want['dtype']} [B, A, {', '.join(map(str, want['trailing']))}]"
+                    " on cpu (a network trained with other time settings needs its own package)")
+
+    def __call__(self, batch: SceneBatch) -> dict[str, Tensor]:
+        inputs = batch_inputs(batch)
+        self.check(inputs)
+        return dict(zip(OUTPUT_NAMES, self._run(list(inputs))))
+
+
 def max_abs_diff(got: dict[str, Tensor], want: dict[str, Tensor]) -> dict[str, float]:
     return {k: float((got[k].float() - want[k].float()).abs().max()) for k in OUTPUT_NAMES}
 
@@ -197,10 +341,10 @@ def run_export(net: nn.Module, scenes, cfg: Mapping, out_dir: str | Path) -> dic
     """Export `net` to the formats in `cfg["formats"]` and check parity on real scenes.
 
     cfg: the `export` block of the composed config as a plain dict (`formats`, `atol`,
-    `opset`; no defaults here). Returns the parity report, also written to
+    `opset`, `aoti`; no defaults here). Returns the parity report, also written to
     `out_dir/export.json`; raises `ExportParityError` when a file is off by more than `atol`.
     """
-    missing = [k for k in ("formats", "atol", "opset") if k not in cfg]
+    missing = [k for k in ("formats", "atol", "opset", "aoti") if k not in cfg]
     if missing:
         raise ValueError(f"export config lacks {missing}: pass the `export` block of the composed "
                          "config (conf/config.yaml)")
@@ -219,7 +363,9 @@ def run_export(net: nn.Module, scenes, cfg: Mapping, out_dir: str | Path) -> dic
               "check_batches": [list(b.hist.shape[:2]) for b in checks],
               "example_batch": list(example.hist.shape[:2])}
     # one torch.export trace serves both the .pt2 file and the ONNX exporter
-    program = trace_program(net, example) if {"onnx", "export"} & set(formats) else None
+    program = trace_program(net, example) if {"onnx", "export", "aoti"} & set(formats) else None
+    aoti = cfg["aoti"]
+    options = aoti_options(aoti["freezing"], aoti["max_autotune"], aoti["threads"])
     writers = {
         "onnx": ("model.onnx", lambda p: export_onnx(net, example, p, opset, program),
                  OnnxRunner),
@@ -227,11 +373,13 @@ def run_export(net: nn.Module, scenes, cfg: Mapping, out_dir: str | Path) -> dic
                         lambda p: ModuleRunner(torch.jit.load(str(p)))),
         "export": ("model.pt2", lambda p: export_program(net, example, p, program),
                    lambda p: ModuleRunner(torch.export.load(str(p)).module())),
+        "aoti": (AOTI_FILE, lambda p: export_aoti(net, example, p, options, program), AotiRunner),
     }
+    skipped = {"onnx": onnx_available, "aoti": aoti_available}
     failed = []
     for fmt in formats:
         name, write, load = writers[fmt]
-        if fmt == "onnx" and (reason := onnx_available()) is not None:
+        if fmt in skipped and (reason := skipped[fmt]()) is not None:
             report["files"][fmt] = {"skipped": reason}
             continue
         t0 = time.perf_counter()
@@ -242,6 +390,8 @@ def run_export(net: nn.Module, scenes, cfg: Mapping, out_dir: str | Path) -> dic
         report["files"][fmt] = {"path": str(path), "bytes": path.stat().st_size,
                                 "seconds": round(time.perf_counter() - t0, 2),
                                 "max_abs_diff": worst, "per_batch": diffs, "ok": worst <= atol}
+        if fmt == "aoti":
+            report["files"][fmt]["inductor_options"] = options
         if worst > atol:
             failed.append(f"{fmt} ({worst:.2e})")
     (out_dir / "export.json").write_text(json.dumps(report, indent=2))

@@ -18,14 +18,25 @@ Input conventions: positions on the data set's regular time grid, right-aligned 
 is the current time); steps before it that a track was not observed at are False in `valid`
 (their positions are ignored, NaN allowed there). With more than T_h steps the last T_h are
 used. Observed positions must be finite, and the target must be observed at the current step.
+
+Backends: the network's forward is the only part that changes. `backend="eager"` (default) runs
+the PyTorch module; `backend="aoti"` runs an AOTInductor package of it (`mfp.export`, CPU only):
+the prebuilt file `package=` (e.g. task=export's model.aoti.pt2), or one compiled on first use
+into `cache_dir` (default ~/.cache/mfp/aoti), named by the checkpoint's content hash, the torch
+version and the thread count, so a changed checkpoint never reuses a stale package. Either way
+the package is checked against the eager network on a probe batch before it is used, within
+`AOTI_ATOL` (the export tolerance).
 """
 
 from __future__ import annotations
 
+import hashlib
+import logging
 import math
 import os
 from collections.abc import Sequence
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -39,6 +50,11 @@ from mfp.data.batch import AGENT_TYPES, Scene, collate_scenes
 from mfp.data.frames import to_global_frame_batch
 from mfp.data.sources._inputs import select_neighbours
 from mfp.data.tracks import scenes_from_tracks
+from mfp.export import AotiPackageError, AotiRunner, aoti_options, export_aoti, max_abs_diff
+
+log = logging.getLogger(__name__)
+BACKENDS = ("eager", "aoti")
+AOTI_ATOL = 1e-4  # conf/config.yaml export.atol: what every exported file must reproduce
 
 # The agent class assumed where `agent_type` is not given: what the data set's targets are.
 DEFAULT_AGENT_TYPE = {"ethucy": "pedestrian"}
@@ -79,21 +95,32 @@ class Predictor:
         rules: the input rules of the data the network was trained on.
         device: where the network runs ("cpu", "cuda", ...).
         batch_size: scenes per forward in `predict_many`.
+        forward: what runs the network on a `SceneBatch` (default: `net` itself; e.g. an
+            `mfp.export.AotiRunner` of it, see `use_aoti`).
     """
 
     def __init__(self, net: nn.Module, rules: InputRules, device: str | torch.device = "cpu",
-                 batch_size: int = 64):
+                 batch_size: int = 64, forward=None):
         self.device = torch.device(device)
         self.net = net.to(self.device).eval()
         self.rules = rules
         self.batch_size = int(batch_size)
+        self.forward = forward if forward is not None else self.net
+        self.backend = "eager" if forward is None else type(forward).__name__
 
     # ----------------------------------------------------------------------------- loading
     @classmethod
     def from_checkpoint(cls, path: str | os.PathLike, device: str | torch.device = "cpu",
-                        batch_size: int = 64) -> Predictor:
+                        batch_size: int = 64, backend: str = "eager",
+                        package: str | os.PathLike | None = None,
+                        cache_dir: str | os.PathLike | None = None) -> Predictor:
         """The network of a Lightning checkpoint written by `mfp.run`, built from the config
-        stored in it; the data set itself is not needed (nothing is read from `data.root`)."""
+        stored in it; the data set itself is not needed (nothing is read from `data.root`).
+        `backend`, `package`, `cache_dir`: how its forward runs (module docstring)."""
+        if backend not in BACKENDS:
+            raise ValueError(f"backend={backend!r}: use one of {', '.join(BACKENDS)}")
+        if package is not None and backend != "aoti":
+            raise ValueError("package= is an AOTInductor package: pass backend='aoti' with it")
         ckpt = load_checkpoint(path)
         saved = (ckpt.get("mfp") or {}).get("config") if isinstance(ckpt, dict) else None
         if not saved:
@@ -105,7 +132,46 @@ class Predictor:
         datamodule = build_datamodule(cfg)  # lazy: nothing is read or built
         net = build_net(cfg, datamodule)
         load_weights(net, path)
-        return cls(net, rules_of(datamodule.source), device=device, batch_size=batch_size)
+        predictor = cls(net, rules_of(datamodule.source), device=device, batch_size=batch_size)
+        if backend == "aoti":
+            predictor.use_aoti(package if package is not None else
+                               cached_package(path, cache_dir), compile_missing=package is None)
+        return predictor
+
+    def use_aoti(self, package: str | os.PathLike, compile_missing: bool = False) -> None:
+        """Run the network's forward from the AOTInductor package at `package`. With
+        `compile_missing` (a cache entry), a missing or unloadable file is compiled from the
+        network first; otherwise it is an AotiPackageError. Refused unless the package
+        reproduces the eager network on a probe batch."""
+        if self.device.type != "cpu":
+            raise ValueError(f"backend='aoti' runs on the cpu; this predictor is on {self.device}")
+        probe = collate_scenes(self.probe_scenes())
+        runner = None
+        if not compile_missing or Path(package).exists():
+            try:
+                runner = AotiRunner(package)
+            except AotiPackageError as err:
+                if not compile_missing:
+                    raise
+                log.warning("rebuilding a damaged cached AOTInductor package: %s", err)
+        if runner is None:
+            options = aoti_options(freezing=True, max_autotune=False, threads=None)
+            runner = AotiRunner(export_aoti(self.net, probe, package, options))
+        with torch.inference_mode():
+            diff = max(max_abs_diff(runner(probe), self.net(probe)).values())
+        if not diff <= AOTI_ATOL:
+            raise AotiPackageError(f"{package} does not reproduce this network (max |diff| "
+                                   f"{diff:.2e} > {AOTI_ATOL}): it was compiled from another "
+                                   "checkpoint; pass that checkpoint's package, or none")
+        self.forward, self.backend = runner, "aoti"
+
+    def probe_scenes(self) -> list[Scene]:
+        """Two small scenes of straight tracks, through the same rules as real ones."""
+        t = self.rules.t_hist
+        steps = np.arange(t, dtype=np.float64)[None, :, None]
+        xy = np.concatenate([steps * [1.0, 0.2], steps * [0.8, -0.1] + [4.0, 3.0],
+                             steps * [-0.5, 0.5] + [-6.0, 1.0]])
+        return [self.scene(xy, scene_id="probe-0"), self.scene(xy[:2], scene_id="probe-1")]
 
     # ----------------------------------------------------------------------------- inference
     def predict(self, positions, valid=None, agent_type=None, target: int = 0,
@@ -136,7 +202,7 @@ class Predictor:
         for start in range(0, len(scenes), self.batch_size):
             batch = collate_scenes(list(scenes[start:start + self.batch_size]))
             with torch.inference_mode():
-                pred = self.net(batch.to(self.device))
+                pred = self.forward(batch.to(self.device))
             traj = to_global_frame_batch(pred["traj"].cpu(), batch.origin, batch.heading)
             probs = pred["logits"].float().softmax(-1).cpu()
             out.extend(Prediction(sid, traj[i].numpy(), probs[i].numpy())
@@ -165,6 +231,19 @@ class Predictor:
             t_hist=r.t_hist, dt=r.dt, scene_ids=[str(scene_id)], has_future=False,
             heading_min_dist=min_dist, heading_fallback=fallback,
         )[0]
+
+
+def cached_package(checkpoint: str | os.PathLike, cache_dir: str | os.PathLike | None) -> Path:
+    """Where the AOTInductor package of `checkpoint` is cached: named by the checkpoint's bytes,
+    the torch version and the thread count compiled into the kernels."""
+    digest = hashlib.sha256()
+    with open(checkpoint, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    root = Path(cache_dir) if cache_dir is not None else (
+        Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "mfp" / "aoti")
+    key = f"{digest.hexdigest()[:20]}-torch{torch.__version__}-t{torch.get_num_threads()}"
+    return root / f"{key}.aoti.pt2"
 
 
 def rules_of(source) -> InputRules:

@@ -1,5 +1,5 @@
-"""`mfp.export`: ONNX, TorchScript and torch.export files match eager on padded real-scene
-batches, and the bench's onnxruntime backend predicts what eager predicts."""
+"""`mfp.export`: ONNX, TorchScript, torch.export and AOTInductor files match eager on padded
+real-scene batches, and the bench's onnxruntime and aoti backends predict what eager predicts."""
 
 from __future__ import annotations
 
@@ -16,9 +16,15 @@ from mfp.build import compose_config
 from mfp.data.batch import collate_scenes
 from mfp.data.sources.synthetic import SyntheticSource
 from mfp.export import (
+    AotiPackageError,
+    AotiRunner,
+    AotiUnavailableError,
     ExportParityError,
     ModuleRunner,
     OnnxRunner,
+    aoti_available,
+    aoti_options,
+    export_aoti,
     max_abs_diff,
     onnx_available,
     parity_batches,
@@ -27,7 +33,10 @@ from mfp.export import (
 from mfp.model import MFPNet
 
 SMALL = dict(hidden=16, heads=2, gate_hidden=8, ffn_mult=2, dropout=0.0)
+# one layer per stack: an AOTInductor compile of it takes ~40 s of CPU here (most of it g++)
+TINY = dict(SMALL, temporal_layers=1, social_layers=1, mode_layers=1)
 NO_ONNX = onnx_available()
+NO_AOTI = aoti_available()
 
 
 def _trained(net: MFPNet) -> MFPNet:
@@ -57,9 +66,27 @@ def net():
 
 @pytest.fixture(scope="module")
 def exported(net, scenes, tmp_path_factory):
-    """Every format, exported once for the module: (report, directory)."""
+    """Every format but AOTInductor (its own fixture, on a tinier net), exported once for the
+    module: (report, directory)."""
     out = tmp_path_factory.mktemp("export")
-    return run_export(net, scenes, composed("export"), out), out
+    return run_export(net, scenes, composed("export", "formats=[onnx,torchscript,export]"),
+                      out), out
+
+
+@pytest.fixture(scope="module")
+def tiny_net():
+    torch.manual_seed(1)
+    return _trained(MFPNet(**TINY))
+
+
+@pytest.fixture(scope="module")
+def aoti_exported(tiny_net, scenes, tmp_path_factory):
+    """The AOTInductor package of `tiny_net`, through run_export: (report, package path)."""
+    if NO_AOTI is not None:
+        pytest.skip(NO_AOTI)
+    out = tmp_path_factory.mktemp("aoti")
+    report = run_export(tiny_net, scenes, composed("export", "formats=[aoti]"), out)
+    return report, out / "model.aoti.pt2"
 
 
 def test_parity_batches_are_padded(scenes) -> None:
@@ -116,6 +143,96 @@ def test_onnxruntime_backend_equals_eager(net, scenes, exported, tmp_path) -> No
     got = runner(batch)
     assert max(max_abs_diff(got, want).values()) <= 1e-4
     torch.testing.assert_close(got["traj"], want["traj"], atol=1e-4, rtol=0)
+
+
+def test_aoti_package_matches_eager_on_unseen_batch_and_agent_counts(tiny_net, scenes,
+                                                                     aoti_exported) -> None:
+    report, path = aoti_exported
+    entry = report["files"]["aoti"]
+    assert entry["ok"] and entry["max_abs_diff"] <= 1e-4 and entry["path"] == str(path)
+    assert entry["inductor_options"]["freezing"] is True  # conf/config.yaml export.aoti
+    runner = AotiRunner(path)  # a fresh load: only the file, no network or config
+    assert runner.threads == torch.get_num_threads()
+    assert runner.signature["hist"] == {"dtype": "float32", "trailing": [20, 4]}
+    # one scene, a few, and every scene padded to the largest (the byte-argmax regression:
+    # padded agents once read indices out of range inside the compiled kernel)
+    for batch in (collate_scenes(scenes[3:4]), collate_scenes(scenes[10:17]),
+                  collate_scenes(scenes)):
+        assert list(batch.hist.shape[:2]) != report["example_batch"]
+        with torch.inference_mode():
+            want = tiny_net(batch)
+        for _ in range(3):  # an out-of-range read would not show on every call
+            assert max(max_abs_diff(runner(batch), want).values()) <= 1e-4
+
+
+def test_aoti_bench_backend_times_the_package_beside_eager(aoti_exported, scenes,
+                                                           tiny_net, tmp_path) -> None:
+    from mfp.bench.report import format_table
+
+    cfg = composed("bench", "backend=aoti", f"aoti_path={aoti_exported[1]}", "warmup=1",
+                   "iters=2", "batch_sizes=[1,3]", "agents=4", f"threads={torch.get_num_threads()}",
+                   "sweep_agents=[2,6]", "sweep_iters=2")
+    report = run_bench(tiny_net, scenes, cfg, tmp_path)
+    assert "error" not in report["backend"] and "warning" not in report["backend"]
+    assert report["backend"]["aoti_path"] == str(aoti_exported[1])
+    for bs in ("1", "3"):
+        timings = report["batches"][bs]["timings"]
+        assert set(timings) == {"model[aoti]", "model[eager]"}
+        assert timings["model[aoti]"]["median_ms"] > 0
+    # dynamic axes: the agent sweep runs on the same package
+    assert [r["agents"] for r in report["sweep"]["rows"]] == [2, 6]
+    assert "model[aoti]" in format_table(report)
+
+
+@pytest.fixture
+def no_compiler():
+    """Inductor searching only for a C++ compiler that does not exist."""
+    from torch._inductor import config
+
+    with config.patch({"cpp.cxx": ("/nonexistent/c++",)}):
+        yield
+
+
+def test_aoti_bench_backend_compiles_when_no_package_is_given(tiny_net, scenes, tmp_path,
+                                                              no_compiler) -> None:
+    """Without aoti_path the backend compiles (here: the compiler is missing, so the backend
+    fails, is reported with the reason and eager is still timed)."""
+    cfg = composed("bench", "backend=aoti", "warmup=1", "iters=2", "batch_sizes=[2]",
+                   "agents=4", "threads=1")
+    report = run_bench(tiny_net, scenes, cfg, tmp_path)
+    assert "C++ compiler" in report["backend"]["error"]
+    assert set(report["batches"]["2"]["timings"]) == {"model[eager]"}
+
+
+def test_missing_compiler_is_reported_with_the_fix(tiny_net, scenes, tmp_path,
+                                                   no_compiler) -> None:
+    reason = aoti_available()
+    assert reason is not None and "apt-get install g++" in reason and "CXX" in reason
+    with pytest.raises(AotiUnavailableError, match="needs a C\\+\\+ compiler"):
+        export_aoti(tiny_net, collate_scenes(scenes[:2]), tmp_path / "m.aoti.pt2",
+                    aoti_options(True, False, None))
+    report = run_export(tiny_net, scenes, composed("export", "formats=[aoti]"), tmp_path)
+    assert "C++ compiler" in report["files"]["aoti"]["skipped"]
+    assert not (tmp_path / "model.aoti.pt2").exists()
+
+
+def test_damaged_or_foreign_package_is_refused_with_the_fix(aoti_exported, scenes,
+                                                            tmp_path) -> None:
+    good = aoti_exported[1].read_bytes()
+    truncated = tmp_path / "truncated.aoti.pt2"
+    truncated.write_bytes(good[: len(good) // 2])
+    noise = tmp_path / "noise.aoti.pt2"
+    noise.write_bytes(b"not a zip archive" * 100)
+    for path in (truncated, noise):
+        with pytest.raises(AotiPackageError, match="not a loadable AOTInductor package.*task=export"):
+            AotiRunner(path)
+    with pytest.raises(AotiPackageError, match="no such AOTInductor package"):
+        AotiRunner(tmp_path / "absent.aoti.pt2")
+    # a batch of other time settings never reaches the compiled code
+    batch = collate_scenes(scenes[:2])
+    batch.hist = batch.hist[:, :, :12]
+    with pytest.raises(AotiPackageError, match="input hist .* takes float32 \\[B, A, 20, 4\\]"):
+        AotiRunner(aoti_exported[1])(batch)
 
 
 def test_export_task_names_its_report_in_the_run_record(tmp_path) -> None:

@@ -163,3 +163,69 @@ def test_a_checkpoint_without_a_run_config_is_refused_with_the_fix(tmp_path):
     torch.save({"state_dict": {}}, path)
     with pytest.raises(CheckpointMismatchError, match="carries no run config"):
         Predictor.from_checkpoint(path)
+
+
+@pytest.fixture(scope="module")
+def aoti_predictor(trained, tmp_path_factory):
+    """The checkpoint's predictor on the AOTInductor backend, compiled into a fresh cache."""
+    from mfp.export import aoti_available
+
+    if (reason := aoti_available()) is not None:
+        pytest.skip(reason)
+    cache = tmp_path_factory.mktemp("aoti-cache")
+    return Predictor.from_checkpoint(trained[0], backend="aoti", cache_dir=cache), cache
+
+
+def test_aoti_backend_predicts_what_eager_predicts(trained, aoti_predictor):
+    ckpt, _, root = trained
+    fast, cache = aoti_predictor
+    assert fast.backend == "aoti" and len(list(cache.glob("*.aoti.pt2"))) == 1
+    eager = Predictor.from_checkpoint(ckpt)
+    scenes = []
+    for sid in IDS:
+        xy, valid, types, agent = _tracks(root / f"{sid}.csv")
+        scenes.append(dict(positions=xy, valid=valid, agent_type=types, target=agent,
+                           scene_id=sid))
+    for got, want in zip(fast.predict_many(scenes), eager.predict_many(scenes)):
+        assert got.scene_id == want.scene_id
+        np.testing.assert_allclose(got.traj, want.traj, atol=1e-4, rtol=0)
+        np.testing.assert_allclose(got.probs, want.probs, atol=1e-5, rtol=0)
+    # the same checks as eager: bad tracks never reach the compiled code
+    with pytest.raises(PredictorInputError, match="fewer than the 20 observed steps"):
+        fast.predict(_straight(t=12))
+
+
+def test_aoti_package_is_compiled_once_and_loads_by_path(trained, aoti_predictor):
+    ckpt = trained[0]
+    _, cache = aoti_predictor
+    (package,) = cache.glob("*.aoti.pt2")
+    stamp = package.stat().st_mtime_ns
+    again = Predictor.from_checkpoint(ckpt, backend="aoti", cache_dir=cache)
+    assert again.backend == "aoti" and package.stat().st_mtime_ns == stamp  # reused
+    by_path = Predictor.from_checkpoint(ckpt, backend="aoti", package=package)
+    xy = _straight(t=20)
+    np.testing.assert_array_equal(by_path.predict(xy).traj, again.predict(xy).traj)
+
+
+def test_aoti_packages_that_do_not_fit_are_refused(trained, tmp_path):
+    from mfp.export import AotiPackageError
+
+    ckpt = trained[0]
+    damaged = tmp_path / "damaged.aoti.pt2"
+    damaged.write_bytes(b"PK\x03\x04 truncated")
+    with pytest.raises(AotiPackageError, match="not a loadable AOTInductor package"):
+        Predictor.from_checkpoint(ckpt, backend="aoti", package=damaged)
+    with pytest.raises(ValueError, match="use one of eager, aoti"):
+        Predictor.from_checkpoint(ckpt, backend="tensorrt")
+    with pytest.raises(ValueError, match="pass backend='aoti'"):
+        Predictor.from_checkpoint(ckpt, package=damaged)
+
+
+def test_a_package_of_another_network_is_refused(aoti_predictor):
+    from mfp.export import AotiPackageError
+
+    (package,) = aoti_predictor[1].glob("*.aoti.pt2")
+    other = _toy_predictor()  # same architecture and time settings, other weights
+    with pytest.raises(AotiPackageError, match="does not reproduce this network"):
+        other.use_aoti(package)
+    assert other.backend == "eager"

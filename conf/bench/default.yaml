@@ -1,5 +1,6 @@
 # Latency / throughput protocol of `task=bench` (mfp/bench/, see its docstring; wired by mfp/tasks/bench.py).
 backend: eager            # eager | compile (torch.compile, inductor) | onnxruntime (runs model.onnx)
+                          # | aoti (AOTInductor package model.aoti.pt2; compile time reported apart)
 threads: 2                # torch.set_num_threads (and onnxruntime intra-op threads)
 warmup: 10                # untimed forwards per batch size
 iters: 100                # timed forwards per batch size (median and p90 reported)
@@ -13,8 +14,9 @@ train_iters: 20
 train_dt: null            # seconds per future step for the loss's velocity term (null: the data set's step)
 bf16: false               # also eager under CPU bf16 autocast: speed-up and minADE/minFDE effect
 onnx_path: null           # onnxruntime backend: an existing model.onnx (null: export one first)
-compile_mode: null        # torch.compile mode (null, max-autotune-no-cudagraphs, ...): its inductor options
-compile_freezing: false   # inductor freezing: weights constant-folded, linears prepacked for oneDNN (inference only)
+aoti_path: null           # aoti backend: an existing model.aoti.pt2 (null: compile one first, with the compile_* options)
+compile_mode: null        # torch.compile (and aoti) mode (null, max-autotune-no-cudagraphs, ...): its inductor options
+compile_freezing: false   # inductor freezing (compile and aoti): weights constant-folded, linears prepacked for oneDNN (inference only)
 compile_cpp_wrapper: true  # inductor cpp_wrapper: the compiled graph is launched from C++, not Python (faster calls)
 onnx_spinning: false      # onnxruntime intra-op threads spin while idle (lower latency, but steals a shared CPU)
 compare: []               # experiment overlays timed beside the model, e.g. [attention_dense, attention_sparse]

@@ -12,7 +12,8 @@ Protocol (fixed; its knobs are conf/bench/default.yaml, passed in as composed by
   (variants, baselines) are timed in the same loop, round-robin per iteration, so machine load
   hits every model alike and the reported ratios are side by side.
 - Backends (`backends`): eager, torch.compile (each batch size compiles on its first call,
-  reported as `compile_s`, never as latency), onnxruntime (an ONNX export run in a session);
+  reported as `compile_s`, never as latency), onnxruntime (an ONNX export run in a session),
+  aoti (an AOTInductor package compiled once for every shape, its compile time reported apart);
   `bf16: true` adds eager (and compiled) runs under CPU bf16 autocast. A backend that fails is
   reported in bench.json and eager still runs.
 - Per batch size and model (`probes`): forward FLOPs, achieved GFLOP/s against the CPU's fp32

@@ -1,4 +1,5 @@
-"""The backends a network is timed on: eager PyTorch, torch.compile (inductor), onnxruntime.
+"""The backends a network is timed on: eager PyTorch, torch.compile (inductor), onnxruntime and
+an AOTInductor package.
 
 - `eager`: the network's forward as it is (optionally under CPU bf16 autocast).
 - `compile`: `torch.compile(net, dynamic=False)`, one specialised graph per input shape, so each
@@ -7,6 +8,11 @@
   `compile_*` keys of the bench config to inductor options.
 - `onnxruntime`: the network exported to ONNX with `mfp.export` (or `bench.onnx_path`), run in
   an onnxruntime session with every graph optimisation and `bench.threads` intra-op threads.
+- `aoti`: the network compiled ahead of time by AOTInductor (`mfp.export.export_aoti`, dynamic
+  batch and agent axes: one compile serves every batch size and the agent sweep), or the package
+  at `bench.aoti_path`; run by `mfp.export.AotiRunner`. The compile is timed apart
+  (`backend.compile_s`); its inductor options are the `compile_*` keys' (the C++ wrapper is
+  implied), with `bench.threads` OpenMP threads compiled in.
 """
 
 from __future__ import annotations
@@ -20,9 +26,9 @@ from torch import nn
 
 from mfp.bench.timing import Runner
 from mfp.data.batch import Scene, SceneBatch, collate_scenes
-from mfp.export import OnnxRunner, export_onnx, onnx_available
+from mfp.export import AotiRunner, OnnxRunner, export_aoti, export_onnx, onnx_available
 
-BACKENDS = ("eager", "compile", "onnxruntime")
+BACKENDS = ("eager", "compile", "onnxruntime", "aoti")
 # compiled runners: the first call per shape compiles; its time goes into the batch entry under
 # the second key, and a failure into the backend's report under the third
 COMPILED = (("model[compile]", "compile_s", "error"),
@@ -85,7 +91,29 @@ def make_runner(net: nn.Module, backend: str, cfg: Mapping, scenes: Sequence[Sce
         runner = OnnxRunner(path, cfg["threads"], spinning=bool(cfg["onnx_spinning"]))
         return runner, {"onnx_path": str(path), "onnxruntime": onnxruntime.__version__,
                         "session": runner.settings}
+    if backend == "aoti":
+        return aoti_runner(net, cfg, scenes, out_dir)
     raise ValueError(f"bench.backend={backend!r} is not one of {', '.join(BACKENDS)}")
+
+
+def aoti_runner(net: nn.Module, cfg: Mapping, scenes: Sequence[Scene],
+                out_dir: Path) -> tuple[Runner, dict]:
+    """The AOTInductor package of `net` (compiled into `out_dir`, or `bench.aoti_path`)."""
+    facts: dict = {}
+    path = cfg["aoti_path"]
+    if not path:
+        options = {k: v for k, v in compile_options(cfg).items() if k != "cpp_wrapper"}
+        options["cpp.threads"] = int(cfg["threads"])
+        t0 = time.perf_counter()
+        path = export_aoti(net, collate_scenes(list(scenes[:2])), out_dir / "model.aoti.pt2",
+                           options)
+        facts = {"compile_s": round(time.perf_counter() - t0, 1), "inductor_options": options}
+    runner = AotiRunner(path)
+    if runner.threads != int(cfg["threads"]):
+        facts["warning"] = (f"{path} was compiled for {runner.threads} threads, the bench runs "
+                            f"{cfg['threads']}: its kernels use {runner.threads}")
+    return runner, {"aoti_path": str(path), "threads_compiled": runner.threads,
+                    "package_torch": runner.metadata.get("mfp.torch"), **facts}
 
 
 def error_text(err: BaseException) -> str:

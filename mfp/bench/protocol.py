@@ -23,7 +23,7 @@ from mfp.runtime import malloc_state
 # the keys of the `bench` config group that the protocol reads (conf/bench/default.yaml)
 KEYS = ("backend", "threads", "warmup", "iters", "batch_sizes", "agents", "sweep_agents",
         "sweep_iters", "train", "train_batch", "train_iters", "train_dt", "bf16", "onnx_path",
-        "compile_mode", "compile_freezing", "compile_cpp_wrapper", "onnx_spinning")
+        "aoti_path", "compile_mode", "compile_freezing", "compile_cpp_wrapper", "onnx_spinning")
 
 
 def check_config(cfg: Mapping) -> None:

@@ -23,6 +23,10 @@ def _row(name: str, shape: str, s: dict, entry: dict) -> str:
 
 
 def _compile_line(report: dict) -> str | None:
+    backend = report["backend"]
+    if "compile_s" in backend:  # aoti: one ahead-of-time compile for every shape
+        return (f"{backend['name']} compile time (once, not in the latencies): "
+                f"{backend['compile_s']:.1f} s; inductor options {backend['inductor_options']}")
     batches = report["batches"]
     compiles = {bs: e["compile_s"] for bs, e in batches.items() if "compile_s" in e}
     if not compiles:

@@ -1,0 +1,85 @@
+"""Eager, torch.compile and the AOTInductor package side by side in one process.
+
+    python benchmarks/backends.py data=av1_real data.root=../shared/data/argoverse1_dev/argoverse1_dev.tar.xz
+    python benchmarks/backends.py --rounds 5 --batch-sizes 1 32 --ckpt path/to/last.ckpt
+
+Positional arguments are Hydra overrides of `python -m mfp.run` (network and validation scenes
+are built from them with mfp.build, as task=bench builds them). `task=bench` times one backend
+beside eager; this times all three on the same batches: per batch size, `--rounds` rounds of
+the bench's timing loop (`mfp.bench.timing.time_runners`: warm-up, then timed forwards,
+round-robin over the runners), so machine load hits every backend alike. Reported per batch
+size and backend: the median over rounds of each round's median, and of the per-round ratios
+to eager; compile times (the AOTI package once, torch.compile per batch size) apart; the load
+average before and after.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+
+def main(args: argparse.Namespace) -> dict:
+    import torch
+
+    from mfp.bench.backends import first_calls, make_runner
+    from mfp.bench.scenes import make_batch, scenes_with_agents
+    from mfp.bench.timing import time_runners
+    from mfp.build import build_datamodule, build_net, compose_config, load_weights
+    from mfp.runtime import tune_malloc
+
+    tune_malloc()  # as every mfp.run task does
+    cfg = compose_config(args.overrides)
+    torch.set_num_threads(int(cfg.bench.threads))
+    torch.manual_seed(int(cfg.seed))
+    datamodule = build_datamodule(cfg)
+    net = build_net(cfg, datamodule).eval()
+    if args.ckpt:
+        load_weights(net, args.ckpt)
+    val = datamodule.dataset("val")
+    scenes = scenes_with_agents([val[i] for i in range(min(len(val), args.num_scenes))],
+                                int(cfg.bench.agents))
+    bench_cfg = {**dict(cfg.bench), "aoti_path": args.aoti_path}
+    out: dict = {"load_avg_start": os.getloadavg()[0], "threads": torch.get_num_threads(),
+                 "agents": int(cfg.bench.agents), "backends": {}, "ms": {}, "ratio": {}}
+    runners = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        for backend in ("eager", "compile", "aoti"):
+            runners[f"model[{backend}]"], facts = make_runner(net, backend, bench_cfg, scenes,
+                                                              Path(tmp))
+            out["backends"][backend] = facts
+        for size in args.batch_sizes:
+            batch = make_batch(scenes, size)
+            entry: dict = {}
+            first_calls(runners, batch, entry, out["backends"]["compile"])
+            out["backends"]["compile"][f"compile_s[{size}]"] = entry.get("compile_s")
+            rounds = [time_runners(runners, batch, args.warmup, args.iters)
+                      for _ in range(args.rounds)]
+            for name in runners:
+                ms = [r[name]["median_ms"] for r in rounds]
+                ratio = [r[name]["median_ms"] / r["model[eager]"]["median_ms"] for r in rounds]
+                out["ms"][f"{size}/{name}"] = round(statistics.median(ms), 3)
+                out["ratio"][f"{size}/{name}"] = round(statistics.median(ratio), 3)
+    out["load_avg_end"] = os.getloadavg()[0]
+    return out
+
+
+if __name__ == "__main__":
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("overrides", nargs="*")
+    parser.add_argument("--ckpt", default=None)
+    parser.add_argument("--aoti-path", default=None, help="a prebuilt model.aoti.pt2")
+    parser.add_argument("--batch-sizes", type=int, nargs="+", default=[1, 32])
+    parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--warmup", type=int, default=10)
+    parser.add_argument("--iters", type=int, default=50)
+    parser.add_argument("--num-scenes", type=int, default=256)
+    t0 = time.perf_counter()
+    result = main(parser.parse_args())
+    result["wall_s"] = round(time.perf_counter() - t0, 1)
+    print(json.dumps(result, indent=2))

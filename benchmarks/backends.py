@@ -1,10 +1,11 @@
 """Eager, torch.compile and the AOTInductor package side by side in one process.
 
     python benchmarks/backends.py data=av1_real data.root=../shared/data/argoverse1_dev/argoverse1_dev.tar.xz
-    python benchmarks/backends.py --rounds 5 --batch-sizes 1 32 --ckpt path/to/last.ckpt
+    python benchmarks/backends.py ckpt_path=path/to/last.ckpt --rounds 5 --batch-sizes 1 32
 
-Positional arguments are Hydra overrides of `python -m mfp.run` (network and validation scenes
-are built from them with mfp.build, as task=bench builds them). `task=bench` times one backend
+Positional arguments are Hydra overrides of `python -m mfp.run task=bench` (network, weights and
+scenes are built from them by mfp.tasks.bench, as task=bench builds them; bench.* options such
+as threads, agents and the compile_* inductor options apply). `task=bench` times one backend
 beside eager; this times all three on the same batches: per batch size, `--rounds` rounds of
 the bench's timing loop (`mfp.bench.timing.time_runners`: warm-up, then timed forwards,
 round-robin over the runners), so machine load hits every backend alike. Reported per batch
@@ -30,21 +31,17 @@ def main(args: argparse.Namespace) -> dict:
     from mfp.bench.backends import first_calls, make_runner
     from mfp.bench.scenes import make_batch, scenes_with_agents
     from mfp.bench.timing import time_runners
-    from mfp.build import build_datamodule, build_net, compose_config, load_weights
+    from mfp.build import compose_config
+    from mfp.record import RunRecord
     from mfp.runtime import tune_malloc
+    from mfp.tasks.bench import bench_scenes, build_for_bench
 
     tune_malloc()  # as every mfp.run task does
-    cfg = compose_config(args.overrides)
+    cfg = compose_config(["task=bench", *args.overrides])
     torch.set_num_threads(int(cfg.bench.threads))
-    torch.manual_seed(int(cfg.seed))
-    datamodule = build_datamodule(cfg)
-    net = build_net(cfg, datamodule).eval()
-    if args.ckpt:
-        load_weights(net, args.ckpt)
-    val = datamodule.dataset("val")
-    scenes = scenes_with_agents([val[i] for i in range(min(len(val), args.num_scenes))],
-                                int(cfg.bench.agents))
-    bench_cfg = {**dict(cfg.bench), "aoti_path": args.aoti_path}
+    datamodule, net = build_for_bench(cfg, Path(tempfile.gettempdir()), RunRecord(task="bench"))
+    scenes = scenes_with_agents(bench_scenes(cfg, datamodule), int(cfg.bench.agents))
+    bench_cfg = dict(cfg.bench)  # bench.aoti_path=... reuses a package
     out: dict = {"load_avg_start": os.getloadavg()[0], "threads": torch.get_num_threads(),
                  "agents": int(cfg.bench.agents), "backends": {}, "ms": {}, "ratio": {}}
     runners = {}
@@ -72,13 +69,10 @@ def main(args: argparse.Namespace) -> dict:
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("overrides", nargs="*")
-    parser.add_argument("--ckpt", default=None)
-    parser.add_argument("--aoti-path", default=None, help="a prebuilt model.aoti.pt2")
     parser.add_argument("--batch-sizes", type=int, nargs="+", default=[1, 32])
     parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--warmup", type=int, default=10)
     parser.add_argument("--iters", type=int, default=50)
-    parser.add_argument("--num-scenes", type=int, default=256)
     t0 = time.perf_counter()
     result = main(parser.parse_args())
     result["wall_s"] = round(time.perf_counter() - t0, 1)

@@ -41,6 +41,6 @@ export:                # task=export (mfp/export.py): formats and the parity tol
   atol: 1.0e-4
   opset: 18
   aoti:                  # inductor options of the AOTInductor compile (mfp.export.aoti_options)
-    freezing: true         # weights folded as constants, linears prepacked for oneDNN (inference only)
+    freezing: false        # true: weights folded as constants, linears prepacked for oneDNN (as bench.compile_freezing)
     max_autotune: false    # benchmark GEMM templates per shape (slower compile)
     threads: null          # OpenMP threads compiled into the kernels (null: this process's torch threads)

@@ -155,7 +155,8 @@ class Predictor:
                     raise
                 log.warning("rebuilding a damaged cached AOTInductor package: %s", err)
         if runner is None:
-            options = aoti_options(freezing=True, max_autotune=False, threads=None)
+            # conf/config.yaml's export.aoti defaults: the package task=export writes
+            options = aoti_options(freezing=False, max_autotune=False, threads=None)
             runner = AotiRunner(export_aoti(self.net, probe, package, options))
         with torch.inference_mode():
             diff = max(max_abs_diff(runner(probe), self.net(probe)).values())

@@ -150,7 +150,7 @@ def test_aoti_package_matches_eager_on_unseen_batch_and_agent_counts(tiny_net, s
     report, path = aoti_exported
     entry = report["files"]["aoti"]
     assert entry["ok"] and entry["max_abs_diff"] <= 1e-4 and entry["path"] == str(path)
-    assert entry["inductor_options"]["freezing"] is True  # conf/config.yaml export.aoti
+    assert entry["inductor_options"]["freezing"] is False  # conf/config.yaml export.aoti
     runner = AotiRunner(path)  # a fresh load: only the file, no network or config
     assert runner.threads == torch.get_num_threads()
     assert runner.signature["hist"] == {"dtype": "float32", "trailing": [20, 4]}

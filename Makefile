@@ -18,8 +18,10 @@ install: $(BIN)/python
 train: install
 	$(BIN)/python -m mfp.run $(ARGS)
 
+# one pytest worker per core (pytest-xdist); a file's tests stay on one worker, sharing its fixtures
+TEST_WORKERS ?= 2
 test: install
-	$(BIN)/python -m pytest -q $(ARGS)
+	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadfile $(ARGS)
 
 test-full: install
 	$(BIN)/python -m pytest -q -m "slow or not slow" $(ARGS)

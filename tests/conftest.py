@@ -9,6 +9,13 @@ from sample_run import AV1_SAMPLE, AV1_SAMPLE_IDS, SampleRun, mfp_run
 
 os.environ.setdefault("WANDB_MODE", "offline")
 os.environ.setdefault("MPLBACKEND", "Agg")
+if os.environ.get("PYTEST_XDIST_WORKER"):
+    # `make test` runs one worker per core: one thread each (and in the runs they start), as
+    # OpenMP threads that outnumber the cores spin against each other
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    import torch
+
+    torch.set_num_threads(1)
 
 
 @pytest.fixture

@@ -176,6 +176,7 @@ def aoti_predictor(trained, tmp_path_factory):
     return Predictor.from_checkpoint(trained[0], backend="aoti", cache_dir=cache), cache
 
 
+@pytest.mark.slow  # compiles the network with a C++ compiler (~45 s); the export tests compile one
 def test_aoti_backend_predicts_what_eager_predicts(trained, aoti_predictor):
     ckpt, _, root = trained
     fast, cache = aoti_predictor
@@ -195,6 +196,7 @@ def test_aoti_backend_predicts_what_eager_predicts(trained, aoti_predictor):
         fast.predict(_straight(t=12))
 
 
+@pytest.mark.slow  # compiles the network with a C++ compiler (~45 s); the export tests compile one
 def test_aoti_package_is_compiled_once_and_loads_by_path(trained, aoti_predictor):
     ckpt = trained[0]
     _, cache = aoti_predictor

@@ -70,7 +70,8 @@ def fill_unobserved(hist: Tensor, hist_mask: Tensor) -> Tensor:
     # last observed step at or before each step, -1 before the first observation (a masked
     # max rather than cummax, which ONNX has no operator for)
     last_seen = torch.where(hist_mask.unsqueeze(-2) & earlier, steps, -1).amax(dim=-1)
-    first_seen = hist_mask.to(torch.uint8).argmax(dim=-1, keepdim=True)  # [..., 1]
+    # int32, not a byte type: inductor's vectorised CPU argmax over bytes is wrong (AVX-512)
+    first_seen = hist_mask.to(torch.int32).argmax(dim=-1, keepdim=True)  # [..., 1]
     # last_seen >= first_seen wherever it is defined, so the maximum picks the fill source
     source = torch.maximum(last_seen, first_seen)
     return hist.gather(-2, source.unsqueeze(-1).expand(hist.shape))

@@ -146,9 +146,10 @@ def test_submitit_local_multirun_writes_each_jobs_metrics(tmp_path, cache_dir):
     assert all(_metrics(j)["status"] == "ok" for j in jobs)
 
 
-@pytest.mark.parametrize(("sig", "moment"), [(signal.SIGKILL, "start"), (signal.SIGKILL, "training"),
-                                           (signal.SIGTERM, "training"),
-                                           (signal.SIGINT, "training")])
+@pytest.mark.parametrize(("sig", "moment"), [
+    pytest.param(signal.SIGKILL, "start", marks=pytest.mark.slow),
+    (signal.SIGKILL, "training"), (signal.SIGTERM, "training"),
+    pytest.param(signal.SIGINT, "training", marks=pytest.mark.slow)])
 def test_killing_the_launcher_leaves_no_rank_behind(tmp_path, cache_dir, sig, moment):
     # start: as soon as rank 1 exists (before it reaches the rendezvous); training: once every
     # rank has joined the process group and the epochs run

@@ -15,6 +15,7 @@ frame, and mirroring before rotating keeps the rotation uniform).
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Sequence
 
 import torch
@@ -63,3 +64,37 @@ class TrainingCollate:
         for transform in self.transforms:
             batch = transform(batch)
         return batch
+
+
+def rotate_batch(batch: SceneBatch, angle: torch.Tensor) -> SceneBatch:
+    """Rotate every scene i of the batch by angle[i] about the frame origin.
+
+    Rotates x, y and vx, vy of `hist` and the future positions; masks stay as they are.
+    The frame (origin/heading) is updated so predictions still map back to the global frame.
+    """
+    c, s = torch.cos(angle).to(batch.hist.dtype), torch.sin(angle).to(batch.hist.dtype)
+
+    def rot(xy: torch.Tensor) -> torch.Tensor:
+        shape = (-1,) + (1,) * (xy.dim() - 2)
+        cc, ss = c.view(shape), s.view(shape)
+        return torch.stack([cc * xy[..., 0] - ss * xy[..., 1], ss * xy[..., 0] + cc * xy[..., 1]], -1)
+
+    hist = batch.hist.clone()
+    hist[..., 0:2] = rot(batch.hist[..., 0:2])
+    if hist.shape[-1] >= 4:
+        hist[..., 2:4] = rot(batch.hist[..., 2:4])
+    fut = None if batch.fut is None else rot(batch.fut)
+    # a point q in the new frame is R(angle) p: global = R(heading) p + o = R(heading - angle) q + o
+    return batch.replace(hist=hist, fut=fut, heading=batch.heading - angle.to(torch.float64))
+
+
+class RandomRotation:
+    """Collate wrapper that rotates each training scene by a uniform random angle."""
+
+    def __init__(self, max_angle: float = math.pi):
+        self.max_angle = float(max_angle)
+
+    def __call__(self, items) -> SceneBatch:
+        batch = collate_scenes(items)
+        angle = (torch.rand(batch.batch_size, dtype=torch.float64) * 2 - 1) * self.max_angle
+        return rotate_batch(batch, angle)

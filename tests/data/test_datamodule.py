@@ -6,8 +6,9 @@ import numpy as np
 import pytest
 import torch
 
+from mfp.data.augment import rotate_batch
 from mfp.data.batch import Scene, SceneBatch
-from mfp.data.datamodule import TrajectoryDataModule, rotate_batch
+from mfp.data.datamodule import TrajectoryDataModule
 from mfp.data.frames import to_global_frame_batch
 from mfp.data.sources.base import SceneSource, Timing
 from mfp.data.sources.synthetic import SyntheticSource
@@ -155,7 +156,7 @@ def test_dataloader_workers_yield_the_same_batches(tmp_path, small_source, worke
 
 
 def test_size_buckets_cover_every_scene_once_with_less_padding(tmp_path, small_source):
-    from mfp.data.datamodule import SizeBucketBatchSampler
+    from mfp.data.sampler import SizeBucketBatchSampler
 
     dm = TrajectoryDataModule(small_source, cache_dir=tmp_path, batch_size=16, progress=False)
     dm.setup("fit")
@@ -174,7 +175,7 @@ def test_size_buckets_cover_every_scene_once_with_less_padding(tmp_path, small_s
 
 
 def _ranks(counts, batch_size, world, **kw):
-    from mfp.data.datamodule import SizeBucketBatchSampler
+    from mfp.data.sampler import SizeBucketBatchSampler
 
     samplers = [SizeBucketBatchSampler(counts, batch_size, rank=r, world_size=world, **kw)
                 for r in range(world)]
@@ -220,7 +221,7 @@ def test_evaluation_ranks_see_each_scene_once_in_as_many_batches(n, world):
 
 
 def test_evaluation_on_more_ranks_than_scenes_is_refused():
-    from mfp.data.datamodule import SizeBucketBatchSampler
+    from mfp.data.sampler import SizeBucketBatchSampler
 
     with pytest.raises(ValueError, match="trainer.devices"):
         list(SizeBucketBatchSampler(torch.ones(2), 16, shuffle=False, rank=0, world_size=3))

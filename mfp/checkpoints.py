@@ -254,7 +254,7 @@ def check_checkpoint(path: str, run_info: dict, module: nn.Module | None = None,
                     f"{msg}. Resume with the same data, start a new run without ckpt_path, or "
                     "set ckpt_check=warn to resume on this data anyway")
             log.warning("%s; resuming anyway (ckpt_check=warn)", msg)
-    elif any(now.get(s) != k for s, k in saved.items()):
+    elif not (common := [s for s in saved if s in now]) or any(saved[s] != now[s] for s in common):
         log.info("checkpoint %s was trained on other data than this run's (%s); using it on this "
                  "run's data", path, ", ".join(sorted(saved)))
     return info

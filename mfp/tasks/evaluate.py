@@ -26,9 +26,12 @@ def validate_and_test(s: Session, ckpt: str | None, record: RunRecord) -> None:
     """Fill `record.val` (and `record.test` where the test split has futures) from `ckpt`'s
     weights, or from the module's current weights when `ckpt` is None."""
     kw = {"ckpt_path": ckpt} if ckpt else {}
-    record.val = _scalars(s.trainer.validate(s.module, datamodule=s.datamodule, verbose=False,
-                                             **kw))
     dm = s.datamodule
+    if dm.splits.get("val") in dm.source.splits():
+        record.val = _scalars(s.trainer.validate(s.module, datamodule=dm, verbose=False, **kw))
+    else:  # a folder with a test split only (a split file that lists only `test`)
+        log.info("the data has no %r split: evaluating the test split alone",
+                 dm.splits.get("val"))
     if "test" not in dm.datasets and not dm.splits.get("test"):
         return
     try:

@@ -128,3 +128,16 @@ def test_resuming_on_a_copied_data_set_reuses_its_caches(av1_sample_run):
                     f"hydra.run.dir={out}"], cwd=run.tmp)
     assert "built cache" not in proc.stdout + proc.stderr
     assert _record(out).status == "ok" and _record(out).epochs == 2
+
+
+def test_eval_on_a_test_only_folder_scores_its_test_split(av1_sample_run):
+    """A labelled folder whose split file lists only `test`: eval scores test, no val needed."""
+    run = av1_sample_run
+    split = run.tmp / "labelled_test_only.json"
+    split.write_text(json.dumps({"test": list(AV1_SAMPLE_IDS)}))
+    out = run.tmp / "eval_test_only"
+    mfp_run([*run.overrides(split_file=split), "task=eval", "data.source.unlabeled_splits=[]",
+             f"ckpt_path={run.ckpt}", f"hydra.run.dir={out}"], cwd=run.tmp)
+    rec = _record(out)
+    assert rec.status == "ok" and rec.val == {}
+    assert rec.test["test/num_scenes"] == len(AV1_SAMPLE_IDS) and "test/minFDE_6" in rec.test

@@ -24,6 +24,7 @@ import logging
 import os
 import shutil
 import tarfile
+from abc import ABC, abstractmethod
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
@@ -276,7 +277,7 @@ def find_csv_folder(root: Path, pattern: str = "*.csv") -> Path | None:
     return None
 
 
-class SkipReporting:
+class SkipReporting(ABC):
     """Mixin for sources with `root`, `on_error`, `skip_report_dir`, `max_skip_fraction`, `name`,
     `fingerprint(split)` and `input_count(split)` (how many inputs a skip is counted against).
 
@@ -294,8 +295,10 @@ class SkipReporting:
         """The folder that input paths are reported (and fingerprinted) relative to."""
         return None if self.root is None else Path(self.root).expanduser()
 
+    @abstractmethod
     def input_count(self, split: str) -> int:
-        raise NotImplementedError
+        """How many inputs (files, tokens) `split` reads: what `max_skip_fraction` is of.
+        A source without it cannot be instantiated."""
 
     def _start_report(self, split: str) -> None:
         if self.on_error == "skip" and self.skip_report_dir is None:

@@ -149,10 +149,11 @@ def _mismatch(path, parts: list[str], saved_config: str | None = None,
         "ckpt_path")
 
 
-def load_weights(net: nn.Module, ckpt_path: str | os.PathLike) -> None:
+def load_weights(net: nn.Module, ckpt_path: str | os.PathLike, ckpt: dict | None = None) -> None:
     """Load the network weights of `ckpt_path` (a Lightning checkpoint or a bare state_dict)
-    into `net`; weights that do not fit raise CheckpointMismatchError naming the file."""
-    ckpt = load_checkpoint(ckpt_path)
+    into `net`; weights that do not fit raise CheckpointMismatchError naming the file. `ckpt`:
+    the file's contents where the caller has already read them."""
+    ckpt = load_checkpoint(ckpt_path) if ckpt is None else ckpt
     if not isinstance(ckpt, dict):
         raise CheckpointMismatchError(f"checkpoint {ckpt_path} holds a {type(ckpt).__name__}, "
                                       "not a state_dict: it is not a checkpoint of an mfp model")
@@ -215,7 +216,7 @@ def input_differences(saved: dict | None, now: dict | None) -> list[str]:
 
 
 def check_checkpoint(path: str, run_info: dict, module: nn.Module | None = None, *,
-                     resume: bool = False, policy: str = "error") -> dict:
+                     resume: bool = False, policy: str = "error", ckpt: dict | None = None) -> dict:
     """The checkpoint's run info, after checking that this run can use it.
 
     Every task: the weights fit `module` (when given), the model settings are those it was
@@ -225,9 +226,9 @@ def check_checkpoint(path: str, run_info: dict, module: nn.Module | None = None,
     (another folder, another split) is one log line: evaluating a checkpoint on new data is what
     it is for. Resuming training (`resume`) also needs the same train and val data, judged by
     their cache keys (content, not location); `policy="warn"` (`ckpt_check=warn`) makes that a
-    warning.
+    warning. `ckpt`: the file's contents where the caller has already read them.
     """
-    ckpt = load_checkpoint(path)
+    ckpt = load_checkpoint(path) if ckpt is None else ckpt
     info = ckpt.get("mfp") if isinstance(ckpt, dict) else None
     if module is not None:
         check_model(path, ckpt, module, info, run_info)

@@ -56,9 +56,6 @@ log = logging.getLogger(__name__)
 BACKENDS = ("eager", "aoti")
 AOTI_ATOL = 1e-4  # conf/config.yaml export.atol: what every exported file must reproduce
 
-# The agent class assumed where `agent_type` is not given: what the data set's targets are.
-DEFAULT_AGENT_TYPE = {"ethucy": "pedestrian"}
-
 
 class PredictorInputError(ValueError):
     """Tracks handed to `Predictor.predict` that the network cannot read (the message says why)."""
@@ -131,7 +128,7 @@ class Predictor:
         cfg = OmegaConf.create(yaml.safe_load(saved))
         datamodule = build_datamodule(cfg)  # lazy: nothing is read or built
         net = build_net(cfg, datamodule)
-        load_weights(net, path)
+        load_weights(net, path, ckpt=ckpt)
         predictor = cls(net, rules_of(datamodule.source), device=device, batch_size=batch_size)
         if backend == "aoti":
             predictor.use_aoti(package if package is not None else
@@ -253,7 +250,7 @@ def rules_of(source) -> InputRules:
     return InputRules(t_hist=int(tm.t_hist), t_fut=int(tm.t_fut), dt=float(tm.dt),
                       radius=source.radius, max_neighbors=source.max_neighbors,
                       heading_min_dist=float(source.heading_min_dist),
-                      default_agent_type=DEFAULT_AGENT_TYPE.get(source.name, "vehicle"))
+                      default_agent_type=source.target_type)
 
 
 def _agent_types(agent_type, n: int, default: str, where: str) -> np.ndarray:

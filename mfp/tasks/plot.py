@@ -28,7 +28,7 @@ def run(cfg: DictConfig, out: Path, record: RunRecord) -> None:
         if not is_global_zero():  # one process draws the figures
             return
         if s.ckpt is not None:
-            load_weights(s.net, s.ckpt)
+            load_weights(s.net, s.ckpt, ckpt=s.saved)
         ds = s.datamodule.dataset(role)
         idx = viz.choose_examples(ds, int(pcfg.get("num_scenes", 16)),
                                   seed=int(pcfg.get("seed", 0)))

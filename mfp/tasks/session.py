@@ -47,12 +47,14 @@ def git_revision() -> str:
 
 @dataclass
 class Session:
-    """What a task runs with; `ckpt` is the resolved `ckpt_path` (None: none given)."""
+    """What a task runs with; `ckpt` is the resolved `ckpt_path` (None: none given) and `saved`
+    its contents, read once ({} without one)."""
 
     datamodule: TrajectoryDataModule
     module: TrajectoryLitModule
     trainer: L.Trainer
     ckpt: str | None
+    saved: dict
 
     @property
     def net(self) -> nn.Module:
@@ -108,12 +110,13 @@ def session(cfg: DictConfig, out: Path, record: RunRecord, stage: str | None,
     resume_info = {}
     if ckpt is not None:
         resume_info = check_checkpoint(ckpt, run_info, module, resume=stage == "fit",
-                                       policy=str(cfg.get("ckpt_check") or "error"))
+                                       policy=str(cfg.get("ckpt_check") or "error"), ckpt=saved)
     resume_step = int(saved.get("global_step", 0)) if ckpt is not None and stage == "fit" else None
     loggers = build.build_loggers(cfg, out, resume_info.get("wandb_id"), resume_step)
     try:
         trainer = build.build_trainer(cfg, build.build_callbacks(cfg, run_info), loggers)
-        yield Session(datamodule=datamodule, module=module, trainer=trainer, ckpt=ckpt)
+        yield Session(datamodule=datamodule, module=module, trainer=trainer, ckpt=ckpt,
+                      saved=saved)
     finally:
         finish_loggers(loggers)
 

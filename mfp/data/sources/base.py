@@ -55,6 +55,8 @@ class SceneSource(ABC):
     min_target_hist: int | None = None
     # bumped when the reader's scenes change for the same input files
     reader_version: int = 1
+    # the class of the agents the data set predicts (an AGENT_TYPES name)
+    target_type: str = "vehicle"
 
     @abstractmethod
     def work_units(self, split: str) -> Sequence[Hashable]:

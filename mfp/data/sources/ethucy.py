@@ -145,6 +145,7 @@ class EthUcySource(SkipReporting, SceneSource):
     """
 
     name = "ethucy"
+    target_type = "pedestrian"
     reader_version = READER_VERSION
     timing = Timing(dt=0.4, t_hist=8, t_fut=12)
 

@@ -28,10 +28,9 @@ config is `mfp.tasks.export`'s job.
 AOTInductor notes. The package's kernels are OpenMP loops with the thread count fixed at compile
 time (`export.aoti.threads`, recorded in the package's metadata with the input signature, which
 `AotiRunner` checks every batch against: a wrong shape would otherwise reach unchecked C++).
-Before the compile, arg-reductions over byte tensors (`argmax` of a uint8 mask) are widened to
-int32: inductor's vectorised CPU argmax (torch 2.13, AVX-512) pairs a 64-lane byte vector with
-16 lanes of indices and reads indices past them, so a padded batch could get an index out of
-range and abort the process; on int32 the lanes match and the result is the same.
+(Inductor's vectorised CPU argmax over byte tensors is wrong in torch 2.13 on AVX-512: it can
+read indices past their lanes and abort the process. The network therefore takes its argmax on
+int32, `mfp.model.frequency.fill_unobserved`, for every backend.)
 """
 
 from __future__ import annotations
@@ -159,16 +158,6 @@ def aoti_options(freezing: bool, max_autotune: bool, threads: int | None) -> dic
             "cpp.threads": int(threads) if threads else torch.get_num_threads()}
 
 
-def _widened(arg_reduction):
-    """`arg_reduction` (aten.argmax / argmin) computed on int32 where the input has one byte per
-    element (module docstring: the vectorised byte kernel reads past its indices)."""
-    def run(x: Tensor, dim: int | None = None, keepdim: bool = False) -> Tensor:
-        if x.dtype not in (torch.uint8, torch.int8, torch.bool):
-            return NotImplemented  # the operator as it is
-        return arg_reduction(x.to(torch.int32), dim, keepdim)
-    return run
-
-
 def _signature(example: SceneBatch) -> dict:
     """Dtype and fixed trailing sizes per input: what a package can check a batch against."""
     return {name: {"dtype": str(t.dtype).removeprefix("torch."), "trailing": list(t.shape[2:])}
@@ -190,9 +179,6 @@ def export_aoti(net: nn.Module, example: SceneBatch, path: str | Path, options: 
         raise ValueError(f"{path}: an AOTInductor package must end in .pt2")
     path.parent.mkdir(parents=True, exist_ok=True)
     program = program if program is not None else trace_program(net, example)
-    aten = torch.ops.aten
-    program = program.run_decompositions({aten.argmax.default: _widened(aten.argmax.default),
-                                          aten.argmin.default: _widened(aten.argmin.default)})
     configs = dict(options)
     threads = int(configs.get("cpp.threads", -1))
     metadata = {"mfp.inputs": json.dumps(_signature(example)), "mfp.torch": torch.__version__,

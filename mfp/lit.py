@@ -43,9 +43,14 @@ from mfp.distributed import (
     stop_on_sigterm,
 )
 from mfp.losses import TrajectoryLoss
-from mfp.metrics.modules import build_metrics, window_ids
+from mfp.metrics.modules import ScoreSpread, build_metrics, window_ids
 
 log = logging.getLogger(__name__)
+# Below this `val/score_spread` (mean std of the mode probabilities over scenes) the scores are
+# practically the same for every scene: seen on real Argoverse data (1e-4 to 4e-4) when a too high
+# learning rate makes the encoders' outputs input-independent in the first few dozen steps; the
+# same model trained at a quarter of that rate gives 0.02.
+SCORE_SPREAD_WARNING = 1e-3
 
 # Lightning's advice to sync epoch-level logs under DDP does not apply here: the metric values are
 # reduced over ranks by torchmetrics before they are logged, and the training losses stay each
@@ -146,6 +151,10 @@ class TrajectoryLitModule(L.LightningModule):
                                           window_metrics=window_metrics)
         # scenes each evaluation saw, summed over ranks: `val/num_scenes` in metrics.json
         self.scene_counts = nn.ModuleDict({"val": SumMetric(), "test": SumMetric()})
+        # do the mode scores depend on the scene at all (`val/score_spread`, a diagnostic)
+        modes = getattr(net, "num_modes", None)
+        self.score_spread = (nn.ModuleDict({"val": ScoreSpread(modes), "test": ScoreSpread(modes)})
+                             if isinstance(modes, int) and modes > 1 else None)
         self.skipped_steps = 0
         self._skip_step = False  # the current step's gradients are to be dropped
         self._batch_ids: list[str] = []
@@ -284,6 +293,8 @@ class TrajectoryLitModule(L.LightningModule):
                        valid=batch.fut_mask[:, 0], maneuver=batch.maneuver,
                        agent_type=batch.agent_type[:, 0], window=window)
         self.scene_counts[stage].update(float(batch.batch_size))
+        if self.score_spread is not None:
+            self.score_spread[stage].update(probs)
 
     def validation_step(self, batch: SceneBatch, batch_idx: int) -> None:
         self._eval_step("val", batch, self.val_metrics)
@@ -302,6 +313,10 @@ class TrajectoryLitModule(L.LightningModule):
                      key=lambda k: (k.count("/"), k))
         if scenes > 0:
             values[f"{stage}/num_scenes"] = scenes
+        if self.score_spread is not None:
+            if scenes > 0:
+                values[f"{stage}/score_spread"] = self.score_spread[stage].compute()
+            self.score_spread[stage].reset()
         if bad and scenes > 0 and stage == "val" and self.trainer.state.fn == "fit":
             msg = (f"the model diverged at epoch {self.current_epoch}: validation "
                    f"{', '.join(f'{k}={float(values[k])}' for k in bad[:8])}"
@@ -313,6 +328,16 @@ class TrajectoryLitModule(L.LightningModule):
         if bad:  # evaluating a checkpoint: NaNs would poison dashboards and tables
             log.warning("%s metrics %s are not finite; left out", stage, bad)
         values = {k: v for k, v in values.items() if k not in bad}
+        spread = values.get(f"{stage}/score_spread")
+        if (spread is not None and stage == "val" and self.trainer.state.fn == "fit"
+                and not self.trainer.sanity_checking and self.trainable
+                and float(spread) < SCORE_SPREAD_WARNING):
+            log.warning(
+                "epoch %d: val/score_spread=%.4f, the mode scores are nearly the same for every "
+                "scene: the network's outputs have stopped depending on its input (the K modes "
+                "are fixed offsets). This happens when the learning rate is too high for the "
+                "data (model.lr=2e-3 on av1_real); lower model.lr (5e-4 there) and check "
+                "model.warmup_ratio.", self.current_epoch, float(spread))
         self.log_dict(values, sync_dist=False)  # torchmetrics already reduced across ranks
 
     def on_validation_epoch_end(self) -> None:

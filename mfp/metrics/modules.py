@@ -36,6 +36,7 @@ __all__ = [
     "BrierMinADE",
     "GroupedMetric",
     "WindowMinError",
+    "ScoreSpread",
     "window_ids",
     "build_metrics",
 ]
@@ -252,6 +253,43 @@ class WindowMinError(Metric):
 
 
 CONVENTIONS = ("argoverse", "nuscenes")
+
+
+class ScoreSpread(Metric):
+    """How much the mode probabilities change from scene to scene: the standard deviation over
+    scenes of each mode's probability, averaged over the K modes (0 when every scene gets the
+    same scores). Not an accuracy metric: a training diagnostic. A network whose outputs no
+    longer depend on its input (every scene gets the same K offsets and the same scores) shows
+    it as a value near 0 while the trajectory metrics still look plausible.
+
+    update(probs [B, K]); states are float64 sums, reduced over DDP ranks like the others.
+    """
+
+    is_differentiable = False
+    higher_is_better = True
+    full_state_update = False
+
+    def __init__(self, num_modes: int, **kwargs) -> None:
+        super().__init__(**kwargs)
+        self.num_modes = int(num_modes)
+        zeros = torch.zeros(self.num_modes, dtype=torch.float64)
+        self.add_state("sum", zeros.clone(), dist_reduce_fx="sum")
+        self.add_state("sum_sq", zeros.clone(), dist_reduce_fx="sum")
+        self.add_state("count", torch.zeros((), dtype=torch.float64), dist_reduce_fx="sum")
+
+    def update(self, probs: torch.Tensor) -> None:
+        p = probs.detach().to(torch.float64)
+        if p.ndim != 2 or p.shape[1] != self.num_modes:
+            raise ValueError(f"ScoreSpread({self.num_modes}) expects probs [B, {self.num_modes}], "
+                             f"got {tuple(p.shape)}")
+        self.sum += p.sum(0)
+        self.sum_sq += p.square().sum(0)
+        self.count += p.shape[0]
+
+    def compute(self) -> torch.Tensor:
+        n = self.count.clamp_min(1.0)
+        var = (self.sum_sq / n - (self.sum / n).square()).clamp_min(0.0)
+        return var.sqrt().mean().to(torch.get_default_dtype())
 
 
 def _metric_set(convention: str, ks: Sequence[int]) -> dict[str, Callable[[], _SampleMean]]:

@@ -212,3 +212,27 @@ def test_two_label_sets_give_separate_breakdowns_in_one_collection():
                 assert f"val/minFDE_6/{name}" not in out
     with pytest.raises(ValueError, match="repeat"):
         build_metrics("argoverse", [6], "val/", groups={"a": ("x", "y"), "b": ("y",)})
+
+
+def test_score_spread_is_the_mean_std_of_each_modes_probability():
+    from mfp.metrics.modules import ScoreSpread
+    torch.manual_seed(0)
+    probs = torch.randn(40, 6).softmax(-1)
+    whole = ScoreSpread(6)
+    whole.update(probs)
+    want = probs.double().std(0, unbiased=False).mean()
+    torch.testing.assert_close(whole.compute().double(), want, rtol=1e-6, atol=1e-9)
+    # accumulated over batches (or ranks: the states are sums) it is the same number
+    parts = ScoreSpread(6)
+    for chunk in probs.split(7):
+        parts.update(chunk)
+    torch.testing.assert_close(parts.compute(), whole.compute())
+    same = ScoreSpread(6)
+    same.update(probs[:1].expand(30, -1))
+    assert same.compute() < 1e-6  # every scene scored alike
+
+
+def test_score_spread_refuses_another_mode_count():
+    from mfp.metrics.modules import ScoreSpread
+    with pytest.raises(ValueError, match=r"probs \[B, 6\]"):
+        ScoreSpread(6).update(torch.rand(4, 5))

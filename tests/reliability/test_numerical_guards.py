@@ -185,3 +185,37 @@ def test_nan_validation_metrics_say_the_model_diverged(compose_cfg, tmp_path, mo
     assert m["status"] == "diverged" and "diverged at epoch 1" in m["error"]
     logged = [r for r in caplog.records if r.name == "mfp.lit" and r.levelname == "ERROR"]
     assert any("diverged at epoch 1" in r.getMessage() for r in logged)
+
+
+def test_scores_that_ignore_the_scene_are_warned_about(compose_cfg, tmp_path, monkeypatch, caplog):
+    # a network whose mode scores are the same for every scene (the input-independent collapse)
+    real_build_module = mfp.build.build_module
+
+    def build_module(cfg, datamodule, net, **kwargs):
+        module = real_build_module(cfg, datamodule, net, **kwargs)
+        real_forward = module.net.forward
+
+        def forward(batch):
+            out = real_forward(batch)
+            if not module.training:
+                out = {**out, "logits": torch.zeros_like(out["logits"])}
+            return out
+
+        module.net.forward = forward
+        return module
+
+    monkeypatch.setattr(mfp.build, "build_module", build_module)
+    run(compose_cfg(["trainer.max_epochs=1"]))
+    m = json.loads((tmp_path / "run" / "metrics.json").read_text())
+    assert m["val"]["val/score_spread"] == 0.0
+    warned = [r.getMessage() for r in caplog.records if r.name == "mfp.lit" and r.levelname == "WARNING"]
+    assert any("val/score_spread=0.0000" in w and "model.lr" in w for w in warned)
+
+
+def test_the_score_spread_warning_follows_its_threshold(compose_cfg, tmp_path, caplog):
+    from mfp.lit import SCORE_SPREAD_WARNING
+    run(compose_cfg(["trainer.max_epochs=1"]))
+    spread = json.loads((tmp_path / "run" / "metrics.json").read_text())["val"]["val/score_spread"]
+    assert spread > 0  # a trained network scores scenes differently
+    warned = any("score_spread" in r.getMessage() for r in caplog.records if r.name == "mfp.lit")
+    assert warned == (spread < SCORE_SPREAD_WARNING)

@@ -2,7 +2,8 @@
 # The reproduction runs behind experiments/RESULTS.md, one section per data setting.
 #
 #   bash experiments/reproduce.sh synthetic   # Tables 4 + 5 + CV on the synthetic default, 3 seeds
-#   bash experiments/reproduce.sh av1_real    # the real Argoverse 1 subset: full, CV, Table 4 rows
+#   bash experiments/reproduce.sh av1_real    # the real Argoverse 1 subset: the recipe (3 seeds) and CV
+#   bash experiments/reproduce.sh av1_tables  # Tables 4 + 5 on av1_real at the quick budget, 3 seeds
 #   bash experiments/reproduce.sh av1_long    # the av1_real full model with a 4x budget (mfp_long)
 #   bash experiments/reproduce.sh ethucy      # ETH/UCY, five leave-one-out folds, best-of-20
 #   bash experiments/reproduce.sh corruption  # full model vs ablation_filter (and CV) under outliers
@@ -20,7 +21,6 @@ LOGS=${REPRO_LOGS:-logs/repro}
 PY=${PYTHON:-$([ -x .venv/bin/python ] && echo .venv/bin/python || echo python)}  # make install's venv when there is one
 SEEDS=${SEEDS:-1,2,3}
 ROWS="full,ablation_filter,ablation_trend,ablation_tsam,ablation_ssam,ablation_patch_loss,attention_dense,attention_sparse,attention_weighted"
-AV1_ROWS="full,ablation_filter,ablation_trend,ablation_tsam,ablation_ssam,ablation_patch_loss"
 FOLDS="eth,hotel,univ,zara1,zara2"
 AV1=${MFP_AV1_REAL:-../shared/data/argoverse1_dev/argoverse1_dev.tar.xz}
 ETH=${MFP_ETHUCY:-../shared/data/eth_ucy_sgan_splits}
@@ -35,10 +35,21 @@ case "${1:-}" in
     $PY -m mfp.run +experiment=baseline_cv paths.log_dir="$LOGS/synthetic"
     ;;
   av1_real)
-    # the Table 4 overlays on the av1_real data (data=av1_real is what +experiment=av1_real selects)
-    $PY -m mfp.run -m data=av1_real data.root="$AV1" "+experiment=$AV1_ROWS" seed=1 \
-      trainer.max_epochs="${EPOCHS_AV1:-4}" paths.log_dir="$LOGS/av1_real" || true
+    # the recipe (+experiment=av1_real), one seed after the other so each run has both cores and
+    # its wall time is the recipe's budget, then the constant-velocity baseline
+    for s in ${SEEDS//,/ }; do
+      $PY -m mfp.run +experiment=av1_real data.root="$AV1" seed="$s" paths.log_dir="$LOGS/av1_real" || true
+    done
     $PY -m mfp.run data=av1_real data.root="$AV1" +experiment=baseline_cv paths.log_dir="$LOGS/av1_real"
+    ;;
+  av1_tables)
+    # every Table 4 and Table 5 row (and the cv_anchor row) with the recipe's data and options at
+    # the quick budget (+experiment=av1_real_quick), 3 seeds, two jobs at a time with one thread
+    # each (Hydra's joblib launcher); EPOCHS_AV1 overrides the quick recipe's epochs
+    sweep=$(for r in ${ROWS//,/ } ablation_cv_anchor; do printf '[av1_real_quick,%s],' "$r"; done)
+    OMP_NUM_THREADS=1 $PY -m mfp.run -m "+experiment=${sweep%,}" \
+      data=av1_real data.root="$AV1" seed="$SEEDS" ${EPOCHS_AV1:+trainer.max_epochs=$EPOCHS_AV1} \
+      hydra/launcher=joblib hydra.launcher.n_jobs=2 paths.log_dir="$LOGS/av1_tables" || true
     ;;
   av1_long)
     # how far the full model gets with more budget than the 20-CPU-minute comparison

@@ -3,15 +3,26 @@
 # train 2,600 / val 400; see ../shared/data/README.md). Not comparable to published Argoverse
 # numbers, which train on about 206,000 sequences.
 #   python -m mfp.run +experiment=av1_real          (data.root defaults to the shared archive)
+#
+# The recipe (measured in experiments/RESULTS.md): batches of 16 and a peak learning rate of
+# 5e-4 for 24 epochs (3,900 steps). The default 2e-3 makes the network input-independent on this
+# data within the first ~40 steps: every scene then gets the same six offsets from the
+# constant-velocity anchor and the same scores (`val/score_spread` ~1e-4; the run warns), and
+# minFDE_6 stalls near 3.2 m. Neighbours as extra targets and mirroring were measured and are
+# not part of it (both worse on val at equal compute).
 defaults:
   - override /data: av1_real
 
 data:
   root: ${oc.env:MFP_AV1_REAL,../shared/data/argoverse1_dev/argoverse1_dev.tar.xz}
+  batch_size: 16
 model:
+  lr: 5.0e-4
   net:
     patch_len: 4
     patch_stride: 2
+trainer:
+  max_epochs: 24
 
 run_name: av1_real
 tags: [table1, av1_real, real_data]

@@ -10,9 +10,14 @@ kernel inductor emits for the same pattern), which
 - applies the activation in the matmul's epilogue, instead of reading and writing the whole
   `[rows, out]` tensor again (GELU on the FFN's 4D-wide hidden tensor is the largest such pass).
 
-The primitive has a fixed cost per call that only pays off on many rows (batch 32 x 17
-agents x 21 tokens has 11,424; batch 1 has 357), so inputs below `FUSED_MIN_ROWS` keep the plain
-path (`task=bench` measures both). The result is the same function (outputs equal to float
+The primitive has a fixed cost per call (~15-25 us on one core here, against ~3 us for
+`F.linear`) and a faster matmul on AMD CPUs, where MKL's sgemm does not take its AVX-512 code
+path (`MKL_VERBOSE=1` names the generic one) while oneDNN does: ~1.8x the throughput at 100-400
+rows x 64 x 256 on one core (~1.5x with two). It pays
+off from about 2 M multiply-adds (rows x in x out) per call, so inputs below
+`FUSED_MIN_WORK` keep the plain path: at batch 1 (17 agents) that fuses the temporal encoder's
+GEMMs over 357 / 187 token rows and keeps the rest, at batch 32 it fuses nearly every Linear
+(`task=bench` measures both). The result is the same function (outputs equal to float
 rounding, tested). Everywhere else the plain ops run: whenever autograd records (training),
 under autocast (the primitive would ignore it), while tracing, compiling or exporting (those
 graphs keep standard ops; inductor fuses them itself), off CPU, or where oneDNN is missing.
@@ -28,8 +33,9 @@ ACTIVATIONS: dict[str, object] = {"none": None, "relu": F.relu, "gelu": F.gelu}
 # oneDNN's post-op names and their algorithm argument ("none" = exact erf GELU)
 _POST_OPS: dict[str, tuple[str, str]] = {"none": ("none", ""), "relu": ("relu", ""),
                                          "gelu": ("gelu", "none")}
-# rows (all axes but the last) from which the primitive beats F.linear (see the docstring)
-FUSED_MIN_ROWS = 2048
+# multiply-adds per call (rows x in x out) from which the primitive beats F.linear (see the
+# docstring; measured on one and two cores of an AMD EPYC)
+FUSED_MIN_WORK = 2_500_000
 
 _ONEDNN = (torch.backends.mkldnn.is_available()
            and hasattr(torch.ops.mkldnn, "_linear_pointwise"))
@@ -45,12 +51,12 @@ def set_fused(enabled: bool) -> bool:
     return previous
 
 
-def fused_active(x: Tensor) -> bool:
-    """Whether `linear` takes the oneDNN path for input `x`."""
-    # the size test first: it is the one that fails at small batches, and each test costs time;
+def fused_active(x: Tensor, out_features: int) -> bool:
+    """Whether `affine` takes the oneDNN path for input `x` and `out_features` outputs."""
+    # the size test first: it is the one that fails for small inputs, and each test costs time;
     # a symbolic size (torch.export, dynamic compile) must not become a guard: plain path
     numel = x.numel()
-    return (type(numel) is int and numel >= FUSED_MIN_ROWS * x.shape[-1] and x.dim() >= 2
+    return (type(numel) is int and numel * out_features >= FUSED_MIN_WORK and x.dim() >= 2
             and _enabled and _ONEDNN and torch.backends.mkldnn.enabled
             and not torch.is_grad_enabled() and x.device.type == "cpu"
             and x.dtype == torch.float32 and not torch.is_autocast_enabled("cpu")
@@ -65,7 +71,7 @@ def linear(x: Tensor, layer: nn.Linear, activation: str = "none") -> Tensor:
 
 def affine(x: Tensor, weight: Tensor, bias: Tensor | None, activation: str = "none") -> Tensor:
     """activation(x W^T + b): x [..., in], weight [out, in], bias [out] or None -> [..., out]."""
-    if fused_active(x) and weight.dtype == torch.float32:
+    if fused_active(x, weight.shape[0]) and weight.dtype == torch.float32:
         attr, algorithm = _POST_OPS[activation]
         return _primitive(x, weight, bias, attr, [], algorithm)
     y = F.linear(x, weight, bias)

@@ -28,7 +28,7 @@ def test_flops_are_counted_also_where_linears_run_fused(small_net, scenes, monke
     net = small_net()
     batch = make_batch(scenes_with_agents(scenes, 5), 4)
     plain = forward_flops(net, batch)
-    monkeypatch.setattr(fused, "FUSED_MIN_ROWS", 1)  # every Linear takes the fused path
+    monkeypatch.setattr(fused, "FUSED_MIN_WORK", 1)  # every Linear takes the fused path
     assert forward_flops(net, batch) == plain > 0
     assert fused._enabled  # the counter restores the switch
 

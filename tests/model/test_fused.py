@@ -11,7 +11,7 @@ from torch import nn
 
 from mfp.data.batch import collate_scenes
 from mfp.model import MFPNet, fused
-from mfp.model.fused import FUSED_MIN_ROWS, fused_active, linear, set_fused
+from mfp.model.fused import FUSED_MIN_WORK, fused_active, linear, set_fused
 
 pytestmark = pytest.mark.skipif(not fused._ONEDNN,
                                 reason="no oneDNN linear primitive in this build")
@@ -24,34 +24,37 @@ ACT = {"none": lambda y: y, "relu": F.relu, "gelu": F.gelu}
 def test_fused_linear_equals_linear_then_activation(activation: str, bias: bool) -> None:
     torch.manual_seed(0)
     layer = nn.Linear(24, 40, bias=bias)
-    x = torch.randn(3, FUSED_MIN_ROWS, 24) * 3
-    strided = torch.randn(3, 24, FUSED_MIN_ROWS).transpose(1, 2) * 3  # not contiguous
+    rows = -(-FUSED_MIN_WORK // (3 * 24 * 40))  # just enough rows for the fused path
+    x = torch.randn(3, rows, 24) * 3
+    strided = torch.randn(3, 24, rows).transpose(1, 2) * 3  # not contiguous
     with torch.inference_mode():
         for inp in (x, strided):
-            assert fused_active(inp)
+            assert fused_active(inp, 40)
             got = linear(inp, layer, activation)
             want = ACT[activation](F.linear(inp, layer.weight, layer.bias))
-            assert got.shape == want.shape == (3, FUSED_MIN_ROWS, 40)
+            assert got.shape == want.shape == (3, rows, 40)
             torch.testing.assert_close(got, want, atol=1e-5, rtol=1e-5)
 
 
 def test_fused_path_is_taken_only_where_it_may_be() -> None:
-    big = torch.randn(FUSED_MIN_ROWS, 8)
-    small = torch.randn(FUSED_MIN_ROWS - 1, 8)
+    rows = -(-FUSED_MIN_WORK // (8 * 10))  # the fewest: rows x in (8) x out (10) multiply-adds
+    big = torch.randn(rows, 8)
+    small = torch.randn(rows - 1, 8)
     with torch.inference_mode():
-        assert fused_active(big) and not fused_active(small)
-        assert not fused_active(big.double())
+        assert fused_active(big, 10) and not fused_active(small, 10)
+        assert not fused_active(big, 9)  # the work counts the outputs too
+        assert not fused_active(big.double(), 10)
         with torch.autocast("cpu", dtype=torch.bfloat16):
-            assert not fused_active(big)
+            assert not fused_active(big, 10)
         previous = set_fused(False)
         try:
-            assert not fused_active(big)
+            assert not fused_active(big, 10)
         finally:
             set_fused(previous)
     with torch.no_grad():
-        assert fused_active(big)
-    assert not fused_active(big)  # grad enabled: training keeps autograd-aware ops
-    assert not fused_active(big.requires_grad_())
+        assert fused_active(big, 10)
+    assert not fused_active(big, 10)  # grad enabled: training keeps autograd-aware ops
+    assert not fused_active(big.requires_grad_(), 10)
 
 
 def test_training_step_never_calls_the_primitive(scene, monkeypatch) -> None:
@@ -59,7 +62,7 @@ def test_training_step_never_calls_the_primitive(scene, monkeypatch) -> None:
     def boom(*args, **kwargs):
         raise AssertionError("oneDNN primitive called while autograd records")
 
-    monkeypatch.setattr(fused, "FUSED_MIN_ROWS", 1)
+    monkeypatch.setattr(fused, "FUSED_MIN_WORK", 1)
     net = MFPNet(hidden=16, heads=2, gate_hidden=4, ffn_mult=2, t_h=6, t_f=4, num_modes=2)
     batch = collate_scenes([scene(3, 6, 4), scene(2, 6, 4, seed=1)])
     calls = []
@@ -67,7 +70,7 @@ def test_training_step_never_calls_the_primitive(scene, monkeypatch) -> None:
     monkeypatch.setattr(fused, "_primitive", lambda *a: calls.append(1) or real(*a))
     with torch.inference_mode():
         net.eval()(batch)
-    assert calls, "inference at FUSED_MIN_ROWS=1 should use the primitive"
+    assert calls, "inference at FUSED_MIN_WORK=1 should use the primitive"
     monkeypatch.setattr(fused, "_primitive", boom)
     out = net.train()(batch)
     (out["traj"].sum() + out["vel"].sum() + out["logits"].sum()).backward()

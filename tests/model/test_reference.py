@@ -45,7 +45,7 @@ def test_outputs_match_frozen_reference(name: str, grad_mode: str, monkeypatch) 
     if grad_mode == "inference-fused":
         if not fused._ONEDNN:
             pytest.skip("this torch build has no oneDNN linear primitive")
-        monkeypatch.setattr(fused, "FUSED_MIN_ROWS", 1)
+        monkeypatch.setattr(fused, "FUSED_MIN_WORK", 1)
     case = REFERENCE[name]
     net = MFPNet(**case["kwargs"])
     net.load_state_dict(_state_dict(case), strict=True)  # names and shapes unchanged

@@ -49,7 +49,7 @@ sys.path.insert(0, str(ROOT))
 
 from mfp.data.batch import Scene, SceneBatch, collate_scenes  # noqa: E402
 
-OLD_REV = "bfadef4"
+OLD_REV = "979cd74"
 # ops that only re-describe memory (no kernel); reshape counts as a copy when it makes one
 VIEW_OPS = {"view", "_unsafe_view", "unsqueeze", "squeeze", "expand", "transpose", "permute",
             "select", "slice", "t", "unbind", "as_strided", "alias", "split", "split_with_sizes",

@@ -198,22 +198,23 @@ class SelectiveAttention(nn.Module):
         self.kv = nn.Linear(dim, 2 * dim)
         self.out = nn.Linear(dim, dim)
         self.attn_drop = nn.Dropout(dropout)
-        query_side, context_side = [self.q], [self.kv]
         if mode == "selective":
             self.gate_q = nn.Linear(dim, gate_hidden)  # W_a and the first-layer bias c
             self.gate_k = nn.Linear(dim, gate_hidden, bias=False)  # W_b
             self.gate_out = nn.Linear(gate_hidden, 1)
             nn.init.zeros_(self.gate_out.weight)
             nn.init.zeros_(self.gate_out.bias)
-            query_side.append(self.gate_q)
-            context_side.append(self.gate_k)
         if mode == "weighted":
             self.mix_logits = nn.Parameter(torch.ones(2))
-        # one GEMM per input tensor: [q | gate_q] from the queries, [k v | gate_k] from the
-        # context, all of [q | k v | gate_q | gate_k] when both are the same tensor
-        self.query_proj = PackedLinear(*query_side)
-        self.context_proj = PackedLinear(*context_side)
-        self.self_proj = PackedLinear(self.q, self.kv, *query_side[1:], *context_side[1:])
+        # one GEMM per input tensor: [gate_q | q] from the queries, [k v | gate_k] from the
+        # context, all of [gate_q | q | k v | gate_k] when both are the same tensor (this order
+        # keeps each side, and q k v, contiguous in the packed output)
+        query_side = [self.gate_q, self.q] if mode == "selective" else [self.q]
+        context_side = [self.kv, self.gate_k] if mode == "selective" else [self.kv]
+        sides = len(query_side)
+        self.self_proj = PackedLinear(*query_side, *context_side)
+        self.query_proj = self.self_proj.part(0, sides)
+        self.context_proj = self.self_proj.part(sides, sides + len(context_side))
 
     def gate(self, query: Tensor, context: Tensor) -> Tensor:
         """G = sigmoid(MLP([s_a ; s_b])) without the concatenation: [B, 1, L_q, L_k]."""
@@ -241,17 +242,17 @@ class SelectiveAttention(nn.Module):
         # one split per projection (its backward is one cat; slices would each zero-fill a
         # gradient of the whole projection)
         if context is query:
-            proj = self.self_proj(query)  # [B, L, 3D (+ 2H)]: q | k v | gate_q | gate_k
+            proj = self.self_proj(query)  # [B, L, (H +) 3D (+ H)]: gate_q | q k v | gate_k
             if gated:
-                proj, gate_u, gate_v = proj.split([3 * dim, self.gate_hidden, self.gate_hidden],
+                gate_u, proj, gate_v = proj.split([self.gate_hidden, 3 * dim, self.gate_hidden],
                                                   dim=-1)
             qkv = proj.unflatten(-1, (3, h, d)).permute(2, 0, 3, 1, 4)
             q, k, v = (qkv if dense else qkv.reshape(3, b * h, l_q, d)).unbind(0)
         else:
-            proj_q = self.query_proj(query)  # [B, L_q, D (+ H)]: q | gate_q
+            proj_q = self.query_proj(query)  # [B, L_q, (H +) D]: gate_q | q
             proj_c = self.context_proj(context)  # [B, L_k, 2D (+ H)]: k v | gate_k
             if gated:
-                proj_q, gate_u = proj_q.split([dim, self.gate_hidden], dim=-1)
+                gate_u, proj_q = proj_q.split([self.gate_hidden, dim], dim=-1)
                 proj_c, gate_v = proj_c.split([2 * dim, self.gate_hidden], dim=-1)
             q = proj_q.unflatten(-1, (h, d)).transpose(1, 2)
             kv = proj_c.unflatten(-1, (2, h, d)).permute(2, 0, 3, 1, 4)

@@ -9,14 +9,16 @@ Open choices resolved:
   integrated velocities, so the velocity head is a separate, auxiliary prediction.
 - Scores are unnormalised logits; softmax belongs to the loss and the metrics.
 
-Speed: the three first layers read the same input and run as one GEMM, the three second layers
-as one block-diagonal GEMM (`mfp.model.packed.PackedLinear`); the MLPs keep their parameters.
+Speed: the three first layers read the same input and run as one GEMM
+(`mfp.model.packed.PackedLinear`, no copy of the weights at inference); each second layer reads
+its slice of that GEMM's output in place. The MLPs keep their parameters.
 """
 
 from __future__ import annotations
 
 from torch import Tensor, nn
 
+from mfp.model.fused import linear
 from mfp.model.layers import MLP
 from mfp.model.packed import PackedLinear
 
@@ -30,13 +32,13 @@ class MultimodalHead(nn.Module):
         self.traj = MLP(dim, dim, 2 * t_f)
         self.vel = MLP(dim, dim, 2 * t_f)
         self.score = MLP(dim, dim, 1)
-        mlps = (self.traj, self.vel, self.score)
-        self.hidden = PackedLinear(*(mlp[0] for mlp in mlps))
-        self.outputs = PackedLinear(*(mlp[2] for mlp in mlps), block_diagonal=True)
+        self.hidden = PackedLinear(self.traj[0], self.vel[0], self.score[0])
 
     def forward(self, modes: Tensor) -> dict[str, Tensor]:
         b, k, _ = modes.shape
-        traj, vel, score = self.outputs.split(self.outputs(self.hidden(modes, "relu")))
+        hidden = self.hidden.split(self.hidden(modes, "relu"))  # 3 x [B, K, D], strided views
+        mlps = self.traj, self.vel, self.score
+        traj, vel, score = (linear(h, mlp[2]) for h, mlp in zip(hidden, mlps, strict=True))
         return {
             "traj": traj.reshape(b, k, self.t_f, 2),
             "vel": vel.reshape(b, k, self.t_f, 2),

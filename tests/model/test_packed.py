@@ -1,16 +1,18 @@
 """mfp.model.packed: one GEMM for several Linears equals the Linears one by one, in training
-(gradients per layer) and at inference (a cached stacked copy that follows every parameter
-update)."""
+(gradients per layer) and at inference (the layers' parameters are views of one stacked
+tensor, which follows every parameter update; a parameter moved elsewhere is stacked afresh)."""
 
 from __future__ import annotations
 
 import copy
+import io
 
 import pytest
 import torch
 from torch import nn
 
 from mfp.model import MFPNet
+from mfp.model.attention import SelectiveAttention, build_attention_mask
 from mfp.model.packed import PackedLinear
 
 
@@ -33,16 +35,6 @@ def test_packed_equals_the_layers_one_by_one(grad_mode: str) -> None:
         got, want = packed(x), _separate(layers, x)
     torch.testing.assert_close(got, want, atol=1e-6, rtol=1e-6)
     assert [p.shape[-1] for p in packed.split(got)] == [5, 7, 3]
-
-
-def test_block_diagonal_gives_each_layer_its_own_input_slice() -> None:
-    layers = nn.Linear(4, 6), nn.Linear(3, 2), nn.Linear(5, 1)
-    packed = PackedLinear(*layers, block_diagonal=True)
-    parts = [torch.randn(3, 4), torch.randn(3, 3), torch.randn(3, 5)]
-    want = torch.cat([layer(p) for layer, p in zip(layers, parts, strict=True)], dim=-1)
-    with torch.inference_mode():
-        got = packed(torch.cat(parts, dim=-1), "relu")
-    torch.testing.assert_close(got, want.relu(), atol=1e-6, rtol=1e-6)
 
 
 def test_training_gradients_reach_each_layer_unchanged() -> None:
@@ -85,6 +77,75 @@ def test_outputs_follow_every_parameter_update() -> None:
     check()
 
 
+def _shares_storage(packed: PackedLinear) -> bool:
+    with torch.inference_mode():
+        weight, _ = packed.packed()
+    return weight.data_ptr() == packed.layers[0].weight.data_ptr()
+
+
+def test_inference_reads_the_parameters_in_place() -> None:
+    """No stacked copy at inference: the parameters are row blocks of the packed weight."""
+    layers = _layers()
+    packed = PackedLinear(*layers)
+    assert _shares_storage(packed)
+    weight, bias = packed.packed()  # with grad: stacked afresh, for autograd
+    assert weight.data_ptr() != layers[0].weight.data_ptr() and weight.requires_grad
+    part = packed.part(1, 3)
+    assert part.layers == layers[1:] and _shares_storage(part)
+    x = torch.randn(3, 8)
+    with torch.inference_mode():
+        torch.testing.assert_close(part(x), _separate(layers[1:], x))
+
+
+@pytest.mark.parametrize("change", ["data", "assign", "deepcopy", "new_bias"])
+def test_a_parameter_given_new_storage_is_stacked_afresh(change: str) -> None:
+    layers = _layers()
+    packed = PackedLinear(*layers)
+    x = torch.randn(3, 8)
+    if change == "data":
+        layers[1].weight.data = torch.randn(7, 8)
+    elif change == "assign":
+        layers[0].load_state_dict({"weight": torch.randn(5, 8), "bias": torch.randn(5)},
+                                  assign=True)
+    elif change == "deepcopy":
+        layers, packed = copy.deepcopy((layers, packed))
+        with torch.no_grad():
+            layers[2].weight.mul_(-1.0)
+    else:
+        layers[2].bias = nn.Parameter(torch.randn(3))
+    assert not _shares_storage(packed)  # deepcopy clones each parameter on its own
+    with torch.inference_mode():
+        torch.testing.assert_close(packed(x), _separate(layers, x))
+
+
+def test_a_saved_and_loaded_module_keeps_sharing() -> None:
+    layers = _layers()
+    packed = PackedLinear(*layers)
+    buffer = io.BytesIO()
+    torch.save((layers, packed), buffer)
+    buffer.seek(0)
+    layers, packed = torch.load(buffer, weights_only=False)
+    assert _shares_storage(packed) and packed._intact()
+
+
+def test_attention_projections_share_one_storage() -> None:
+    """Self-attention's packed projection and the query / context halves of cross-attention
+    read the same tensors, and stay correct after a state_dict load."""
+    attn = SelectiveAttention(16, 2, "selective", gate_hidden=4).eval()
+    for proj in (attn.self_proj, attn.query_proj, attn.context_proj):
+        assert _shares_storage(proj)
+    assert attn.query_proj.layers == (attn.gate_q, attn.q)
+    assert attn.context_proj.layers == (attn.kv, attn.gate_k)
+    twin = SelectiveAttention(16, 2, "selective", gate_hidden=4).eval()
+    attn.load_state_dict(twin.state_dict())
+    assert _shares_storage(attn.self_proj)
+    x, ctx = torch.randn(2, 5, 16), torch.randn(2, 7, 16)
+    with torch.inference_mode():
+        for q, c in ((x, x), (x, ctx)):
+            mask = build_attention_mask(torch.ones(2, c.shape[1], dtype=torch.bool))
+            torch.testing.assert_close(attn(q, c, mask), twin(q, c, mask))
+
+
 def test_inference_outputs_can_be_read_outside_inference_mode() -> None:
     layers = _layers()
     packed = PackedLinear(*layers)
@@ -98,8 +159,8 @@ def test_inference_outputs_can_be_read_outside_inference_mode() -> None:
     assert all(p.grad is not None for layer in layers for p in layer.parameters())
 
 
-def test_different_input_widths_need_block_diagonal() -> None:
-    with pytest.raises(ValueError, match="block_diagonal"):
+def test_layers_must_read_the_same_input_width() -> None:
+    with pytest.raises(ValueError, match="input widths"):
         PackedLinear(nn.Linear(4, 2), nn.Linear(5, 2))
 
 

@@ -14,10 +14,17 @@ LayerNorms so each side keeps its own statistics.
 
 from __future__ import annotations
 
+import torch
 from torch import Tensor, nn
 
 from mfp.model.attention import AttentionMask, SelectiveAttention
 from mfp.model.fused import linear
+
+
+def layer_norm(x: Tensor, norm: nn.LayerNorm) -> Tensor:
+    """`norm(x)` without the module call and functional wrapper (a few microseconds each, and
+    a forward runs 22 of them)."""
+    return torch.layer_norm(x, norm.normalized_shape, norm.weight, norm.bias, norm.eps)
 
 
 class MLP(nn.Sequential):
@@ -62,24 +69,24 @@ class AttentionBlock(nn.Module):
         )
         self.drop = nn.Dropout(dropout)
 
-    def _drop(self, x: Tensor, drop: nn.Module) -> Tensor:
-        # eval mode (or p = 0): skip the call, an identity that still costs a dispatch
-        return drop(x) if self.training and drop.p > 0 else x
-
     def forward(self, x: Tensor, mask: AttentionMask, context: Tensor | None = None, *,
                 last_only: bool = False) -> Tensor:
         """`last_only` (self-attention): keys and values from every token of `x`, but only the
         last token is updated and returned ([B, 1, D]); `mask` must then be that row's mask.
         It is exactly the last row of the full block, at 1 / L_q of the query-side cost."""
-        q = self.norm_q(x)
+        q = layer_norm(x, self.norm_q)
         if context is None:
             kv = q
             if last_only:
                 x, q = x[:, -1:], q[:, -1:]
         else:
             assert self.norm_kv is not None, "built without cross=True"
-            kv = self.norm_kv(context)
-        x = x + self._drop(self.attn(q, kv, mask), self.drop)
-        up, _, drop, down = self.ffn  # the Sequential keeps the checkpoint names ffn.0 / ffn.3
-        h = self._drop(linear(self.norm_ff(x), up, "gelu"), drop)
-        return x + self._drop(linear(h, down), self.drop)
+            kv = layer_norm(context, self.norm_kv)
+        up, _, ffn_drop, down = self.ffn  # the Sequential keeps the checkpoint names ffn.0 / ffn.3
+        if self.training and (self.drop.p > 0 or ffn_drop.p > 0):
+            x = x + self.drop(self.attn(q, kv, mask))
+            h = ffn_drop(linear(layer_norm(x, self.norm_ff), up, "gelu"))
+            return x + self.drop(linear(h, down))
+        # eval mode (or p = 0): no dropout calls, identities that still cost a dispatch
+        x = x + self.attn(q, kv, mask)
+        return x + linear(linear(layer_norm(x, self.norm_ff), up, "gelu"), down)

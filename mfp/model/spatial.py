@@ -29,7 +29,7 @@ import torch
 from torch import Tensor, nn
 
 from mfp.model.attention import AttentionMask, build_attention_mask
-from mfp.model.layers import AttentionBlock
+from mfp.model.layers import AttentionBlock, layer_norm
 
 
 def _heads(blocks: nn.ModuleList) -> int | None:
@@ -65,7 +65,7 @@ class SocialEncoder(nn.Module):
             mask = build_attention_mask(agent_mask, heads=_heads(self.blocks))
         for block in self.blocks:
             nodes = block(nodes, mask)
-        return self.norm(nodes)
+        return layer_norm(nodes, self.norm)
 
 
 class ModeQueryDecoder(nn.Module):
@@ -100,4 +100,4 @@ class ModeQueryDecoder(nn.Module):
         q = self.queries + anchor.unsqueeze(1)
         for block in self.blocks:
             q = block(q, mask, context=nodes)
-        return self.norm(q)
+        return layer_norm(q, self.norm)

@@ -34,7 +34,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from mfp.model.attention import AttentionMask, build_attention_mask
-from mfp.model.layers import MLP, AttentionBlock
+from mfp.model.layers import MLP, AttentionBlock, layer_norm
 from mfp.model.trend import TrendPatcher
 
 
@@ -95,7 +95,7 @@ class TemporalBranch(nn.Module):
         for block in self.blocks[:-1]:
             x = block(x, mask)
         x = self.blocks[-1](x, mask.last_query(), last_only=True)
-        return self.norm(x[:, 0])
+        return layer_norm(x[:, 0], self.norm)
 
 
 class TemporalEncoder(nn.Module):

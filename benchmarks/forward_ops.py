@@ -5,7 +5,7 @@ inference latency and training steps, in one process.
     python benchmarks/forward_ops.py --argoverse ../shared/data/argoverse1_dev/argoverse1_dev.tar.xz
     python benchmarks/forward_ops.py --rounds 5 --threads 1 --train
 
-The earlier revision (`--old-rev`, default the commit before the packed projections) is read
+The earlier revision (`--old-rev`, default 979cd74) is read
 with `git show` into a temporary package, so both networks run in the same interpreter with the
 same weights: the new network loads the old one's state_dict strictly (checkpoint
 compatibility) and the outputs are compared before timing. Both are built with

@@ -42,7 +42,10 @@ Speed (each is the same function, pinned by the tests and the frozen reference o
 - Projections that read the same tensor are one GEMM (`mfp.model.packed.PackedLinear`):
   self-attention computes Q, K, V and both halves of the gate's first layer at once;
   cross-attention (and the last-query-only block) one GEMM per side. The parameters stay the
-  separate `q`, `kv`, `gate_q`, `gate_k` Linears, so checkpoints and gradients are unchanged.
+  separate `q`, `kv`, `gate_q`, `gate_k` Linears, so checkpoints and gradients are unchanged;
+  they are views of one stacked weight and bias in the order gate_q | q | kv | gate_k, so at
+  inference self-attention's GEMM reads that whole tensor and cross-attention its query and
+  context halves, in place (no stacking copy per call).
 - Heads are split with one copy per side (`[B, L, parts, h, d_k] -> [parts, B h, L, d_k]`) and
   merged with one; `dense` hands strided views straight to `F.scaled_dot_product_attention`.
 - The mixes are one `torch.lerp` each: `lerp(SA, DA, G) = G DA + (1 - G) SA`, and for
@@ -51,8 +54,9 @@ Speed (each is the same function, pinned by the tests and the frozen reference o
   In training, the mix and the gate are autograd Functions that save their inputs and
   recompute the score-sized intermediates (and the hidden tensor) in backward
   (`mfp.model.scores`): about 30 % less saved for backward, the same gradients.
-- Linear calls go through `mfp.model.fused`: one oneDNN call with the bias fused in at large
-  eager inference batches, `F.linear` everywhere else.
+- Linear calls go through `mfp.model.fused`: one oneDNN call with the bias (and the FFN's GELU)
+  fused in for GEMMs from ~2.5 M multiply-adds in eager inference (at batch 1 the token-wide
+  projections of the temporal encoder), `F.linear` everywhere else.
 """
 
 from __future__ import annotations

@@ -10,6 +10,10 @@ pre-norm one used by AST and most trajectory transformers (HiVT, QCNet):
 Open choices resolved here: FFN expansion `ffn_mult` (default 4, as in HiVT/QCNet; the paper gives
 none) and GELU in the FFN. Cross-attention normalises queries and context with separate
 LayerNorms so each side keeps its own statistics.
+
+Speed: the block calls its LayerNorms' and Linears' functions with their parameters (no module
+call per norm or layer; `mfp.model.fused.linear` fuses bias and GELU into large GEMMs at
+inference) and, in eval mode or without dropout, makes no dropout calls.
 """
 
 from __future__ import annotations

@@ -27,8 +27,8 @@ def test_modes_are_decoded_independently() -> None:
 
 
 def test_packed_head_equals_the_three_mlps() -> None:
-    """One GEMM for the three first layers and one block-diagonal GEMM for the second layers
-    give each MLP's own output, in inference and in training (gradients per MLP)."""
+    """One GEMM for the three first layers, each second layer on its slice of its output: each
+    MLP's own output, in inference and in training (gradients per MLP)."""
     head = MultimodalHead(16, 12)
     modes = torch.randn(2, 5, 16)
     with torch.inference_mode():

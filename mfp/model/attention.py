@@ -245,21 +245,23 @@ class SelectiveAttention(nn.Module):
         gate_u = gate_v = None
         # one split per projection (its backward is one cat; slices would each zero-fill a
         # gradient of the whole projection)
+        # (the C methods split_with_sizes and view: Tensor.split and .unflatten are Python
+        # wrappers, a few microseconds per call at batch 1)
         if context is query:
             proj = self.self_proj(query)  # [B, L, (H +) 3D (+ H)]: gate_q | q k v | gate_k
             if gated:
-                gate_u, proj, gate_v = proj.split([self.gate_hidden, 3 * dim, self.gate_hidden],
-                                                  dim=-1)
-            qkv = proj.unflatten(-1, (3, h, d)).permute(2, 0, 3, 1, 4)
+                gate_u, proj, gate_v = proj.split_with_sizes(
+                    [self.gate_hidden, 3 * dim, self.gate_hidden], dim=-1)
+            qkv = proj.view(b, l_q, 3, h, d).permute(2, 0, 3, 1, 4)
             q, k, v = (qkv if dense else qkv.reshape(3, b * h, l_q, d)).unbind(0)
         else:
             proj_q = self.query_proj(query)  # [B, L_q, (H +) D]: gate_q | q
             proj_c = self.context_proj(context)  # [B, L_k, 2D (+ H)]: k v | gate_k
             if gated:
-                gate_u, proj_q = proj_q.split([self.gate_hidden, dim], dim=-1)
-                proj_c, gate_v = proj_c.split([2 * dim, self.gate_hidden], dim=-1)
-            q = proj_q.unflatten(-1, (h, d)).transpose(1, 2)
-            kv = proj_c.unflatten(-1, (2, h, d)).permute(2, 0, 3, 1, 4)
+                gate_u, proj_q = proj_q.split_with_sizes([self.gate_hidden, dim], dim=-1)
+                proj_c, gate_v = proj_c.split_with_sizes([2 * dim, self.gate_hidden], dim=-1)
+            q = proj_q.view(b, l_q, h, d).transpose(1, 2)
+            kv = proj_c.view(b, l_k, 2, h, d).permute(2, 0, 3, 1, 4)
             if not dense:
                 q, kv = q.reshape(b * h, l_q, d), kv.reshape(2, b * h, l_k, d)
             k, v = kv.unbind(0)

@@ -71,9 +71,13 @@ def linear(x: Tensor, layer: nn.Linear, activation: str = "none") -> Tensor:
 
 def affine(x: Tensor, weight: Tensor, bias: Tensor | None, activation: str = "none") -> Tensor:
     """activation(x W^T + b): x [..., in], weight [out, in], bias [out] or None -> [..., out]."""
-    if fused_active(x, weight.shape[0]) and weight.dtype == torch.float32:
+    # the size test inline: most calls at small batches fail it (no further call to pay for)
+    numel = x.numel()
+    if (type(numel) is int and numel * weight.shape[0] >= FUSED_MIN_WORK
+            and fused_active(x, weight.shape[0]) and weight.dtype == torch.float32):
         attr, algorithm = _POST_OPS[activation]
         return _primitive(x, weight, bias, attr, [], algorithm)
     y = F.linear(x, weight, bias)
-    act = ACTIVATIONS[activation]
-    return y if act is None else act(y)
+    if activation == "none":
+        return y
+    return ACTIVATIONS[activation](y)

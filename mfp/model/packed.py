@@ -120,4 +120,4 @@ class PackedLinear:
 
     def split(self, y: Tensor) -> tuple[Tensor, ...]:
         """[..., sum(out_i)] -> one view per layer, [..., out_i]."""
-        return y.split(self.sizes, dim=-1)
+        return y.split_with_sizes(self.sizes, dim=-1)

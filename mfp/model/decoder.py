@@ -37,8 +37,8 @@ class MultimodalHead(nn.Module):
     def forward(self, modes: Tensor) -> dict[str, Tensor]:
         b, k, _ = modes.shape
         hidden = self.hidden.split(self.hidden(modes, "relu"))  # 3 x [B, K, D], strided views
-        mlps = self.traj, self.vel, self.score
-        traj, vel, score = (linear(h, mlp[2]) for h, mlp in zip(hidden, mlps, strict=True))
+        outputs = (second for _, _, second in (self.traj, self.vel, self.score))  # 2nd layers
+        traj, vel, score = (linear(h, out) for h, out in zip(hidden, outputs, strict=True))
         return {
             "traj": traj.reshape(b, k, self.t_f, 2),
             "vel": vel.reshape(b, k, self.t_f, 2),

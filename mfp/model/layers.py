@@ -39,8 +39,9 @@ class MLP(nn.Sequential):
 
     def forward(self, x: Tensor) -> Tensor:
         # Linear + ReLU as one fused call at inference (mfp.model.fused); the Sequential keeps
-        # the checkpoint names 0. / 2.
-        return linear(linear(x, self[0], "relu"), self[2])
+        # the checkpoint names 0. / 2. (unpacked by iterating, cheaper than indexing)
+        first, _, second = self
+        return linear(linear(x, first, "relu"), second)
 
 
 class AttentionBlock(nn.Module):

@@ -98,9 +98,10 @@ class TemporalBranch(nn.Module):
         if len(self.blocks) == 0:
             return self.norm(x[:, -1])
         mask = self._mask(key_valid, zero_empty=False)
-        for block in self.blocks[:-1]:
+        *blocks, last = self.blocks  # (iterating: a ModuleList slice builds a new ModuleList)
+        for block in blocks:
             x = block(x, mask)
-        x = self.blocks[-1](x, mask.last_query(), last_only=True)
+        x = last(x, mask.last_query(), last_only=True)
         return layer_norm(x[:, 0], self.norm)
 
 

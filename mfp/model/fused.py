@@ -64,9 +64,26 @@ def fused_active(x: Tensor, out_features: int) -> bool:
             and not torch.compiler.is_compiling() and not torch.compiler.is_exporting())
 
 
+_PLAIN = (nn.Linear, nn.LayerNorm)
+
+
+def weight_and_bias(module: nn.Module) -> tuple[Tensor, Tensor | None]:
+    """`(module.weight, module.bias)` of a Linear or LayerNorm, read from its parameter dict when
+    it is exactly that class: attribute access on a Module runs the Python `__getattr__` (a
+    forward reads ~150 of them). A subclass (a parametrized layer makes one) or a layer whose
+    weight is not a registered parameter goes through the attributes."""
+    if type(module) in _PLAIN:
+        params = module._parameters
+        weight = params.get("weight")
+        if weight is not None:
+            return weight, params.get("bias")
+    return module.weight, module.bias
+
+
 def linear(x: Tensor, layer: nn.Linear, activation: str = "none") -> Tensor:
     """activation(layer(x)): x [..., in] -> [..., out]."""
-    return affine(x, layer.weight, layer.bias, activation)
+    weight, bias = weight_and_bias(layer)
+    return affine(x, weight, bias, activation)
 
 
 def affine(x: Tensor, weight: Tensor, bias: Tensor | None, activation: str = "none") -> Tensor:

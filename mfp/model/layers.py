@@ -22,13 +22,14 @@ import torch
 from torch import Tensor, nn
 
 from mfp.model.attention import AttentionMask, SelectiveAttention
-from mfp.model.fused import linear
+from mfp.model.fused import linear, weight_and_bias
 
 
 def layer_norm(x: Tensor, norm: nn.LayerNorm) -> Tensor:
     """`norm(x)` without the module call and functional wrapper (a few microseconds each, and
     a forward runs 22 of them)."""
-    return torch.layer_norm(x, norm.normalized_shape, norm.weight, norm.bias, norm.eps)
+    weight, bias = weight_and_bias(norm)
+    return torch.layer_norm(x, norm.normalized_shape, weight, bias, norm.eps)
 
 
 class MLP(nn.Sequential):

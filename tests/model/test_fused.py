@@ -75,3 +75,27 @@ def test_training_step_never_calls_the_primitive(scene, monkeypatch) -> None:
     out = net.train()(batch)
     (out["traj"].sum() + out["vel"].sum() + out["logits"].sum()).backward()
     assert net.head.traj[0].weight.grad is not None and net.embed.mlp[0].weight.grad is not None
+
+
+def test_weight_and_bias_reads_what_the_module_would() -> None:
+    """The parameter-dict shortcut for plain Linear / LayerNorm, the attributes otherwise (a
+    parametrized layer's weight is computed; a norm without affine has none)."""
+    from torch.nn.utils import parametrize
+
+    from mfp.model.fused import weight_and_bias
+
+    class Doubled(nn.Module):
+        def forward(self, w):
+            return 2.0 * w
+
+    plain, norm, bare = nn.Linear(4, 3), nn.LayerNorm(4), nn.LayerNorm(4, elementwise_affine=False)
+    assert weight_and_bias(plain) == (plain.weight, plain.bias)
+    assert weight_and_bias(norm) == (norm.weight, norm.bias)
+    assert weight_and_bias(bare) == (None, None)
+    assert weight_and_bias(nn.Linear(4, 3, bias=False))[1] is None
+    twisted = nn.Linear(4, 3)
+    parametrize.register_parametrization(twisted, "weight", Doubled())
+    weight, bias = weight_and_bias(twisted)
+    torch.testing.assert_close(weight, 2.0 * twisted.parametrizations.weight.original)
+    x = torch.randn(2, 4)
+    torch.testing.assert_close(linear(x, twisted), twisted(x))

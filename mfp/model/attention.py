@@ -68,7 +68,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from mfp.model.fused import linear
+from mfp.model.fused import linear, weight_and_bias
 from mfp.model.packed import PackedLinear
 from mfp.model.scores import mix_scores, pair_gate, softmax_lastdim
 
@@ -227,7 +227,7 @@ class SelectiveAttention(nn.Module):
     def _gate(self, u: Tensor, v: Tensor) -> Tensor:
         """u [B, L_q, H] (W_a s_a + c), v [B, L_k, H] (W_b s_b) -> G [B, 1, L_q, L_k]."""
         b, l_q, _ = u.shape
-        gate = pair_gate(u, v, self.gate_out.weight, self.gate_out.bias)
+        gate = pair_gate(u, v, *weight_and_bias(self.gate_out))
         return gate.view(b, 1, l_q, v.shape[1])
 
     def _heads(self, query: Tensor, context: Tensor) -> tuple[Tensor, Tensor, Tensor,

@@ -72,6 +72,7 @@ class TemporalBranch(nn.Module):
             for _ in range(layers)
         )
         self.norm = nn.LayerNorm(dim)
+        self.mask_heads = heads if layers else None  # the per-head mask the blocks read
 
     def _inputs(self, tokens: Tensor, valid: Tensor) -> tuple[Tensor, Tensor]:
         n = tokens.shape[0]
@@ -79,8 +80,8 @@ class TemporalBranch(nn.Module):
         return x, F.pad(valid, (0, 1), value=True)  # the summary key is always valid
 
     def _mask(self, key_valid: Tensor, zero_empty: bool) -> AttentionMask:
-        heads = self.blocks[0].attn.heads if len(self.blocks) else None
-        return build_attention_mask(key_valid, causal=True, zero_empty=zero_empty, heads=heads)
+        return build_attention_mask(key_valid, causal=True, zero_empty=zero_empty,
+                                    heads=self.mask_heads)
 
     def encode(self, tokens: Tensor, valid: Tensor) -> Tensor:
         x, key_valid = self._inputs(tokens, valid)

@@ -12,15 +12,16 @@ kernel inductor emits for the same pattern), which
 
 The primitive has a fixed cost per call (~15-25 us on one core here, against ~3 us for
 `F.linear`) and a faster matmul on AMD CPUs, where MKL's sgemm does not take its AVX-512 code
-path (`MKL_VERBOSE=1` names the generic one) while oneDNN does: ~1.8x the throughput at 100-400
-rows x 64 x 256 on one core (~1.5x with two). It pays
-off from about 2 M multiply-adds (rows x in x out) per call, so inputs below
-`FUSED_MIN_WORK` keep the plain path: at batch 1 (17 agents) that fuses the temporal encoder's
-GEMMs over 357 / 187 token rows and keeps the rest, at batch 32 it fuses nearly every Linear
-(`task=bench` measures both). The result is the same function (outputs equal to float
-rounding, tested). Everywhere else the plain ops run: whenever autograd records (training),
-under autocast (the primitive would ignore it), while tracing, compiling or exporting (those
-graphs keep standard ops; inductor fuses them itself), off CPU, or where oneDNN is missing.
+path (`MKL_VERBOSE=1` names the generic one) while oneDNN does: ~1.8x the throughput at
+100-400 rows x 64 x 256 on one core in isolation (~1.5x with two; less inside a forward, whose
+other operators evict the GEMMs' operands). It pays off from about 2 M multiply-adds
+(rows x in x out) per call, so smaller calls (`FUSED_MIN_WORK`) keep the plain path: at batch 1
+(17 agents) the temporal encoder's GEMMs over 357 / 187 token rows are fused and the rest is
+not; at batch 32 nearly every Linear is (`task=bench` measures both). The result is the same
+function (outputs equal to float rounding, tested). Everywhere else the plain ops run: whenever
+autograd records (training), under autocast (the primitive would ignore it), while tracing,
+compiling or exporting (those graphs keep standard ops; inductor fuses them itself), off CPU,
+or where oneDNN is missing.
 """
 
 from __future__ import annotations

@@ -5,7 +5,7 @@ inference latency and training steps, in one process.
     python benchmarks/forward_ops.py --argoverse ../shared/data/argoverse1_dev/argoverse1_dev.tar.xz
     python benchmarks/forward_ops.py --rounds 5 --threads 1 --train
 
-The earlier revision (`--old-rev`, default the commit before the packed projections) is read
+The earlier revision (`--old-rev`, default 979cd74) is read
 with `git show` into a temporary package, so both networks run in the same interpreter with the
 same weights: the new network loads the old one's state_dict strictly (checkpoint
 compatibility) and the outputs are compared before timing. Both are built with
@@ -49,7 +49,7 @@ sys.path.insert(0, str(ROOT))
 
 from mfp.data.batch import Scene, SceneBatch, collate_scenes  # noqa: E402
 
-OLD_REV = "bfadef4"
+OLD_REV = "979cd74"
 # ops that only re-describe memory (no kernel); reshape counts as a copy when it makes one
 VIEW_OPS = {"view", "_unsafe_view", "unsqueeze", "squeeze", "expand", "transpose", "permute",
             "select", "slice", "t", "unbind", "as_strided", "alias", "split", "split_with_sizes",

@@ -42,7 +42,10 @@ Speed (each is the same function, pinned by the tests and the frozen reference o
 - Projections that read the same tensor are one GEMM (`mfp.model.packed.PackedLinear`):
   self-attention computes Q, K, V and both halves of the gate's first layer at once;
   cross-attention (and the last-query-only block) one GEMM per side. The parameters stay the
-  separate `q`, `kv`, `gate_q`, `gate_k` Linears, so checkpoints and gradients are unchanged.
+  separate `q`, `kv`, `gate_q`, `gate_k` Linears, so checkpoints and gradients are unchanged;
+  they are views of one stacked weight and bias in the order gate_q | q | kv | gate_k, so at
+  inference self-attention's GEMM reads that whole tensor and cross-attention its query and
+  context halves, in place (no stacking copy per call).
 - Heads are split with one copy per side (`[B, L, parts, h, d_k] -> [parts, B h, L, d_k]`) and
   merged with one; `dense` hands strided views straight to `F.scaled_dot_product_attention`.
 - The mixes are one `torch.lerp` each: `lerp(SA, DA, G) = G DA + (1 - G) SA`, and for
@@ -51,8 +54,9 @@ Speed (each is the same function, pinned by the tests and the frozen reference o
   In training, the mix and the gate are autograd Functions that save their inputs and
   recompute the score-sized intermediates (and the hidden tensor) in backward
   (`mfp.model.scores`): about 30 % less saved for backward, the same gradients.
-- Linear calls go through `mfp.model.fused`: one oneDNN call with the bias fused in at large
-  eager inference batches, `F.linear` everywhere else.
+- Linear calls go through `mfp.model.fused`: one oneDNN call with the bias (and the FFN's GELU)
+  fused in for GEMMs from ~2.5 M multiply-adds in eager inference (at batch 1 the token-wide
+  projections of the temporal encoder), `F.linear` everywhere else.
 """
 
 from __future__ import annotations
@@ -64,7 +68,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from mfp.model.fused import linear
+from mfp.model.fused import linear, weight_and_bias
 from mfp.model.packed import PackedLinear
 from mfp.model.scores import mix_scores, pair_gate, softmax_lastdim
 
@@ -198,22 +202,23 @@ class SelectiveAttention(nn.Module):
         self.kv = nn.Linear(dim, 2 * dim)
         self.out = nn.Linear(dim, dim)
         self.attn_drop = nn.Dropout(dropout)
-        query_side, context_side = [self.q], [self.kv]
         if mode == "selective":
             self.gate_q = nn.Linear(dim, gate_hidden)  # W_a and the first-layer bias c
             self.gate_k = nn.Linear(dim, gate_hidden, bias=False)  # W_b
             self.gate_out = nn.Linear(gate_hidden, 1)
             nn.init.zeros_(self.gate_out.weight)
             nn.init.zeros_(self.gate_out.bias)
-            query_side.append(self.gate_q)
-            context_side.append(self.gate_k)
         if mode == "weighted":
             self.mix_logits = nn.Parameter(torch.ones(2))
-        # one GEMM per input tensor: [q | gate_q] from the queries, [k v | gate_k] from the
-        # context, all of [q | k v | gate_q | gate_k] when both are the same tensor
-        self.query_proj = PackedLinear(*query_side)
-        self.context_proj = PackedLinear(*context_side)
-        self.self_proj = PackedLinear(self.q, self.kv, *query_side[1:], *context_side[1:])
+        # one GEMM per input tensor: [gate_q | q] from the queries, [k v | gate_k] from the
+        # context, all of [gate_q | q | k v | gate_k] when both are the same tensor (this order
+        # keeps each side, and q k v, contiguous in the packed output)
+        query_side = [self.gate_q, self.q] if mode == "selective" else [self.q]
+        context_side = [self.kv, self.gate_k] if mode == "selective" else [self.kv]
+        sides = len(query_side)
+        self.self_proj = PackedLinear(*query_side, *context_side)
+        self.query_proj = self.self_proj.part(0, sides)
+        self.context_proj = self.self_proj.part(sides, sides + len(context_side))
 
     def gate(self, query: Tensor, context: Tensor) -> Tensor:
         """G = sigmoid(MLP([s_a ; s_b])) without the concatenation: [B, 1, L_q, L_k]."""
@@ -222,7 +227,7 @@ class SelectiveAttention(nn.Module):
     def _gate(self, u: Tensor, v: Tensor) -> Tensor:
         """u [B, L_q, H] (W_a s_a + c), v [B, L_k, H] (W_b s_b) -> G [B, 1, L_q, L_k]."""
         b, l_q, _ = u.shape
-        gate = pair_gate(u, v, self.gate_out.weight, self.gate_out.bias)
+        gate = pair_gate(u, v, *weight_and_bias(self.gate_out))
         return gate.view(b, 1, l_q, v.shape[1])
 
     def _heads(self, query: Tensor, context: Tensor) -> tuple[Tensor, Tensor, Tensor,
@@ -240,21 +245,23 @@ class SelectiveAttention(nn.Module):
         gate_u = gate_v = None
         # one split per projection (its backward is one cat; slices would each zero-fill a
         # gradient of the whole projection)
+        # (the C methods split_with_sizes and view: Tensor.split and .unflatten are Python
+        # wrappers, a few microseconds per call at batch 1)
         if context is query:
-            proj = self.self_proj(query)  # [B, L, 3D (+ 2H)]: q | k v | gate_q | gate_k
+            proj = self.self_proj(query)  # [B, L, (H +) 3D (+ H)]: gate_q | q k v | gate_k
             if gated:
-                proj, gate_u, gate_v = proj.split([3 * dim, self.gate_hidden, self.gate_hidden],
-                                                  dim=-1)
-            qkv = proj.unflatten(-1, (3, h, d)).permute(2, 0, 3, 1, 4)
+                gate_u, proj, gate_v = proj.split_with_sizes(
+                    [self.gate_hidden, 3 * dim, self.gate_hidden], dim=-1)
+            qkv = proj.view(b, l_q, 3, h, d).permute(2, 0, 3, 1, 4)
             q, k, v = (qkv if dense else qkv.reshape(3, b * h, l_q, d)).unbind(0)
         else:
-            proj_q = self.query_proj(query)  # [B, L_q, D (+ H)]: q | gate_q
+            proj_q = self.query_proj(query)  # [B, L_q, (H +) D]: gate_q | q
             proj_c = self.context_proj(context)  # [B, L_k, 2D (+ H)]: k v | gate_k
             if gated:
-                proj_q, gate_u = proj_q.split([dim, self.gate_hidden], dim=-1)
-                proj_c, gate_v = proj_c.split([2 * dim, self.gate_hidden], dim=-1)
-            q = proj_q.unflatten(-1, (h, d)).transpose(1, 2)
-            kv = proj_c.unflatten(-1, (2, h, d)).permute(2, 0, 3, 1, 4)
+                gate_u, proj_q = proj_q.split_with_sizes([self.gate_hidden, dim], dim=-1)
+                proj_c, gate_v = proj_c.split_with_sizes([2 * dim, self.gate_hidden], dim=-1)
+            q = proj_q.view(b, l_q, h, d).transpose(1, 2)
+            kv = proj_c.view(b, l_k, 2, h, d).permute(2, 0, 3, 1, 4)
             if not dense:
                 q, kv = q.reshape(b * h, l_q, d), kv.reshape(2, b * h, l_k, d)
             k, v = kv.unbind(0)

@@ -10,14 +10,26 @@ pre-norm one used by AST and most trajectory transformers (HiVT, QCNet):
 Open choices resolved here: FFN expansion `ffn_mult` (default 4, as in HiVT/QCNet; the paper gives
 none) and GELU in the FFN. Cross-attention normalises queries and context with separate
 LayerNorms so each side keeps its own statistics.
+
+Speed: the block calls its LayerNorms' and Linears' functions with their parameters (no module
+call per norm or layer; `mfp.model.fused.linear` fuses bias and GELU into large GEMMs at
+inference) and, in eval mode or without dropout, makes no dropout calls.
 """
 
 from __future__ import annotations
 
+import torch
 from torch import Tensor, nn
 
 from mfp.model.attention import AttentionMask, SelectiveAttention
-from mfp.model.fused import linear
+from mfp.model.fused import linear, weight_and_bias
+
+
+def layer_norm(x: Tensor, norm: nn.LayerNorm) -> Tensor:
+    """`norm(x)` without the module call and functional wrapper (a few microseconds each, and
+    a forward runs 22 of them)."""
+    weight, bias = weight_and_bias(norm)
+    return torch.layer_norm(x, norm.normalized_shape, weight, bias, norm.eps)
 
 
 class MLP(nn.Sequential):
@@ -28,8 +40,9 @@ class MLP(nn.Sequential):
 
     def forward(self, x: Tensor) -> Tensor:
         # Linear + ReLU as one fused call at inference (mfp.model.fused); the Sequential keeps
-        # the checkpoint names 0. / 2.
-        return linear(linear(x, self[0], "relu"), self[2])
+        # the checkpoint names 0. / 2. (unpacked by iterating, cheaper than indexing)
+        first, _, second = self
+        return linear(linear(x, first, "relu"), second)
 
 
 class AttentionBlock(nn.Module):
@@ -62,24 +75,24 @@ class AttentionBlock(nn.Module):
         )
         self.drop = nn.Dropout(dropout)
 
-    def _drop(self, x: Tensor, drop: nn.Module) -> Tensor:
-        # eval mode (or p = 0): skip the call, an identity that still costs a dispatch
-        return drop(x) if self.training and drop.p > 0 else x
-
     def forward(self, x: Tensor, mask: AttentionMask, context: Tensor | None = None, *,
                 last_only: bool = False) -> Tensor:
         """`last_only` (self-attention): keys and values from every token of `x`, but only the
         last token is updated and returned ([B, 1, D]); `mask` must then be that row's mask.
         It is exactly the last row of the full block, at 1 / L_q of the query-side cost."""
-        q = self.norm_q(x)
+        q = layer_norm(x, self.norm_q)
         if context is None:
             kv = q
             if last_only:
                 x, q = x[:, -1:], q[:, -1:]
         else:
             assert self.norm_kv is not None, "built without cross=True"
-            kv = self.norm_kv(context)
-        x = x + self._drop(self.attn(q, kv, mask), self.drop)
-        up, _, drop, down = self.ffn  # the Sequential keeps the checkpoint names ffn.0 / ffn.3
-        h = self._drop(linear(self.norm_ff(x), up, "gelu"), drop)
-        return x + self._drop(linear(h, down), self.drop)
+            kv = layer_norm(context, self.norm_kv)
+        up, _, ffn_drop, down = self.ffn  # the Sequential keeps the checkpoint names ffn.0 / ffn.3
+        if self.training and (self.drop.p > 0 or ffn_drop.p > 0):
+            x = x + self.drop(self.attn(q, kv, mask))
+            h = ffn_drop(linear(layer_norm(x, self.norm_ff), up, "gelu"))
+            return x + self.drop(linear(h, down))
+        # eval mode (or p = 0): no dropout calls, identities that still cost a dispatch
+        x = x + self.attn(q, kv, mask)
+        return x + linear(linear(layer_norm(x, self.norm_ff), up, "gelu"), down)

@@ -25,6 +25,12 @@ that one query (keys and values from every token; `AttentionBlock(last_only=True
 exactly the last row of the full block at 1 / L of its query-side cost (attention rows, gate,
 output projection, FFN). One causal mask per branch serves every block (the last one reads its
 last row). `encode` keeps the full stack for analysis; tests check `forward == encode[:, -1]`.
+The token-wide GEMMs (every block's projections and FFN over B' x 21 point and B' x 11 trend
+tokens, the last block's keys and values) run as fused oneDNN calls at inference
+(`mfp.model.fused`). The two branches run one after the other: their weights differ, so one
+grouped computation of both (branch as a batch axis, trends padded to the points' length) would
+need batched matmuls (MKL's, ~1.9x the time of the two oneDNN calls per GEMM at batch 1 on the
+AMD CPU measured) over twice the trend rows, more than the operator calls it saves.
 """
 
 from __future__ import annotations
@@ -34,7 +40,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from mfp.model.attention import AttentionMask, build_attention_mask
-from mfp.model.layers import MLP, AttentionBlock
+from mfp.model.layers import MLP, AttentionBlock, layer_norm
 from mfp.model.trend import TrendPatcher
 
 
@@ -66,6 +72,7 @@ class TemporalBranch(nn.Module):
             for _ in range(layers)
         )
         self.norm = nn.LayerNorm(dim)
+        self.mask_heads = heads if layers else None  # the per-head mask the blocks read
 
     def _inputs(self, tokens: Tensor, valid: Tensor) -> tuple[Tensor, Tensor]:
         n = tokens.shape[0]
@@ -73,8 +80,8 @@ class TemporalBranch(nn.Module):
         return x, F.pad(valid, (0, 1), value=True)  # the summary key is always valid
 
     def _mask(self, key_valid: Tensor, zero_empty: bool) -> AttentionMask:
-        heads = self.blocks[0].attn.heads if len(self.blocks) else None
-        return build_attention_mask(key_valid, causal=True, zero_empty=zero_empty, heads=heads)
+        return build_attention_mask(key_valid, causal=True, zero_empty=zero_empty,
+                                    heads=self.mask_heads)
 
     def encode(self, tokens: Tensor, valid: Tensor) -> Tensor:
         x, key_valid = self._inputs(tokens, valid)
@@ -92,10 +99,11 @@ class TemporalBranch(nn.Module):
         if len(self.blocks) == 0:
             return self.norm(x[:, -1])
         mask = self._mask(key_valid, zero_empty=False)
-        for block in self.blocks[:-1]:
+        *blocks, last = self.blocks  # (iterating: a ModuleList slice builds a new ModuleList)
+        for block in blocks:
             x = block(x, mask)
-        x = self.blocks[-1](x, mask.last_query(), last_only=True)
-        return self.norm(x[:, 0])
+        x = last(x, mask.last_query(), last_only=True)
+        return layer_norm(x[:, 0], self.norm)
 
 
 class TemporalEncoder(nn.Module):

@@ -27,13 +27,22 @@ BLOCK_METRICS = ("minADE", "minFDE", "MR")  # Table 1's columns, per K
 
 
 def full_model_name(rows: dict[str, list[Job]]) -> str | None:
-    """The block's full-model row: the first of FULL_MODEL_RUNS that has runs."""
+    """The block's full-model row of Tables 4 and 5: the first of FULL_MODEL_RUNS that has runs
+    (`mfp` first: the ablation sweeps run the full model with the ablations' budget)."""
     return next((n for n in FULL_MODEL_RUNS if rows.get(n)), None)
 
 
+def headline_model_name(rows: dict[str, list[Job]]) -> str | None:
+    """The block's model of Table 1, the headline and the breakdowns: the data setting's own
+    experiment (`av1_real`, the tuned recipe) where it has runs, else `mfp`. On a data setting
+    with both, `mfp` is the quick-budget full model of the ablation sweep."""
+    own = next((n for n in FULL_MODEL_RUNS if n != "mfp" and rows.get(n)), None)
+    return own or full_model_name(rows)
+
+
 def full_and_baselines(rows: dict[str, list[Job]]) -> list[str]:
-    """The full-model row of a block (if any) and its baseline rows, in table order."""
-    return [n for n in (full_model_name(rows), *BASELINE_RUNS) if n and rows.get(n)]
+    """The headline model of a block (if any) and its baseline rows, in table order."""
+    return [n for n in (headline_model_name(rows), *BASELINE_RUNS) if n and rows.get(n)]
 
 
 def is_ethucy(key: DataKey) -> bool:

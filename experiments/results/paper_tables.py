@@ -33,6 +33,7 @@ from .names import (
     comparability,
     data_label,
     full_model_name,
+    headline_model_name,
     paper_dataset,
     short_label,
 )
@@ -88,7 +89,7 @@ def table1(blocks: Blocks, paper: dict, stage: str, digits: int) -> list[Table]:
             t.notes.append(f"No run with the {name} metric convention was found.")
         for key, rows in ours:
             label = data_label(key, block_timing(rows))
-            names = [n for n in (full_model_name(rows),) if n] + \
+            names = [n for n in (headline_model_name(rows),) if n] + \
                 [b for b in BASELINE_RUNS if rows.get(b)]
             for n in names:
                 runs = rows[n]

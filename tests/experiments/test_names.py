@@ -37,3 +37,16 @@ def test_comparability_with_the_paper():
     assert paper_dataset(("ethucy_eth", "nuscenes", (20,))) is None  # no data set of the paper
     assert comparability(("ethucy_eth", "nuscenes", (20,)), "val") == \
         "The paper reports no numbers for this data."
+
+
+def test_the_headline_takes_the_settings_recipe_and_the_ablations_take_mfp():
+    from experiments.results.names import full_and_baselines, full_model_name, headline_model_name
+    # av1_real with both the tuned recipe and the quick-budget sweep of Tables 4 and 5
+    rows = {"av1_real": ["recipe run"], "mfp": ["quick run"], "ablation_tsam": ["quick run"],
+            "baseline_cv": ["cv run"]}
+    assert headline_model_name(rows) == "av1_real"
+    assert full_model_name(rows) == "mfp"  # beside ablations of the same budget
+    assert full_and_baselines(rows) == ["av1_real", "baseline_cv"]
+    # the synthetic default has only `mfp`, which is both
+    assert headline_model_name({"mfp": ["run"]}) == full_model_name({"mfp": ["run"]}) == "mfp"
+    assert headline_model_name({"baseline_cv": ["run"]}) is None

@@ -223,6 +223,7 @@ def test_aoti_packages_that_do_not_fit_are_refused(trained, tmp_path):
         Predictor.from_checkpoint(ckpt, package=damaged)
 
 
+@pytest.mark.slow  # needs the compiled package of aoti_predictor (~90 s on an AMD core)
 def test_a_package_of_another_network_is_refused(aoti_predictor):
     from mfp.export import AotiPackageError
 

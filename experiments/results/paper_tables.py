@@ -57,11 +57,12 @@ def load_paper(path: str | os.PathLike | None = None) -> dict:
 
 
 def _block_k(key: DataKey, paper_k: int) -> int | None:
-    """The paper's K where the block has it, else the block's first K."""
+    """The paper's K where the block has it, else the block's K nearest to it (the larger on a
+    tie): Argoverse's [1, 6] against the paper's K = 5 gives 6, not the most-probable-mode K = 1."""
     ks = list(key[2])
     if paper_k in ks:
         return paper_k
-    return ks[0] if ks else None
+    return min(ks, key=lambda k: (abs(k - paper_k), -k)) if ks else None
 
 
 def table1(blocks: Blocks, paper: dict, stage: str, digits: int) -> list[Table]:

@@ -187,3 +187,11 @@ def test_paper_rows_match_the_experiment_configs(paper):
             cfg = yaml.safe_load((ROOT / "conf" / "experiment" / f"{name}.yaml").read_text())
             assert cfg["run_name"] == name
             assert f"table{number}" in cfg["tags"]
+
+
+def test_ablation_tables_compare_the_k_nearest_the_papers():
+    from experiments.results.paper_tables import _block_k
+    assert _block_k(("av1_real", "argoverse", (1, 6)), 5) == 6  # not the most probable mode alone
+    assert _block_k(("nuscenes", "nuscenes", (5, 10)), 5) == 5
+    assert _block_k(("synthetic", "argoverse", (6,)), 5) == 6
+    assert _block_k(("x", "nuscenes", (4, 6)), 5) == 6  # a tie takes the larger K

@@ -134,6 +134,7 @@ def test_ddp_predictions_are_gathered_each_scene_once(tmp_path, cache_dir):
     assert m["num_predictions"] == len(ids) == len(set(ids)) == n_test
 
 
+@pytest.mark.slow  # ~40 s on an AMD core (submitit's job pickling); the joblib multirun test stays
 def test_submitit_local_multirun_writes_each_jobs_metrics(tmp_path, cache_dir):
     sweep = tmp_path / "multi"
     args = ["-m", "hydra/launcher=submitit_local", "hydra.launcher.timeout_min=5", "seed=1,2",
@@ -148,7 +149,8 @@ def test_submitit_local_multirun_writes_each_jobs_metrics(tmp_path, cache_dir):
 
 @pytest.mark.parametrize(("sig", "moment"), [
     pytest.param(signal.SIGKILL, "start", marks=pytest.mark.slow),
-    (signal.SIGKILL, "training"), (signal.SIGTERM, "training"),
+    (signal.SIGKILL, "training"),
+    pytest.param(signal.SIGTERM, "training", marks=pytest.mark.slow),
     pytest.param(signal.SIGINT, "training", marks=pytest.mark.slow)])
 def test_killing_the_launcher_leaves_no_rank_behind(tmp_path, cache_dir, sig, moment):
     # start: as soon as rank 1 exists (before it reaches the rendezvous); training: once every

@@ -8,8 +8,8 @@
 # 5e-4 for 24 epochs (3,900 steps). The default 2e-3 makes the network input-independent on this
 # data within the first ~40 steps: every scene then gets the same six offsets from the
 # constant-velocity anchor and the same scores (`val/score_spread` ~1e-4; the run warns), and
-# minFDE_6 stalls near 3.2 m. Neighbours as extra targets and mirroring were measured and are
-# not part of it (both worse on val at equal compute).
+# minFDE_6 stalls near 3.2 m. In single-seed trials, neighbours as extra targets (with mirroring)
+# and mirroring alone were behind this recipe at equal compute, so neither is part of it yet.
 defaults:
   - override /data: av1_real
 

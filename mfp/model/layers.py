@@ -89,10 +89,10 @@ class AttentionBlock(nn.Module):
             assert self.norm_kv is not None, "built without cross=True"
             kv = layer_norm(context, self.norm_kv)
         up, _, ffn_drop, down = self.ffn  # the Sequential keeps the checkpoint names ffn.0 / ffn.3
-        if self.training and (self.drop.p > 0 or ffn_drop.p > 0):
-            x = x + self.drop(self.attn(q, kv, mask))
-            h = ffn_drop(linear(layer_norm(x, self.norm_ff), up, "gelu"))
-            return x + self.drop(linear(h, down))
         # eval mode (or p = 0): no dropout calls, identities that still cost a dispatch
-        x = x + self.attn(q, kv, mask)
-        return x + linear(linear(layer_norm(x, self.norm_ff), up, "gelu"), down)
+        dropping = self.training and (self.drop.p > 0 or ffn_drop.p > 0)
+        out = self.attn(q, kv, mask)
+        x = x + (self.drop(out) if dropping else out)
+        h = linear(layer_norm(x, self.norm_ff), up, "gelu")
+        out = linear(ffn_drop(h) if dropping else h, down)
+        return x + (self.drop(out) if dropping else out)

@@ -158,9 +158,9 @@ def test_gradients_nonfinite_below_loss_scale_one_are_the_models_failure(compose
     assert poisoned["id"] in str(err.value)
 
 
-def test_nan_validation_metrics_say_the_model_diverged(compose_cfg, tmp_path, monkeypatch,
-                                                       caplog):
-    # weights that have become NaN: every validation prediction is NaN from epoch 1 on
+def change_eval_outputs(monkeypatch, change) -> None:
+    """The run's network returns `change(module, out)` instead of `out` outside training
+    (validation, test): a model gone wrong in a chosen way, the training itself untouched."""
     real_build_module = mfp.build.build_module
 
     def build_module(cfg, datamodule, net, **kwargs):
@@ -169,14 +169,19 @@ def test_nan_validation_metrics_say_the_model_diverged(compose_cfg, tmp_path, mo
 
         def forward(batch):
             out = real_forward(batch)
-            if not module.training and module.current_epoch >= 1:
-                out = {**out, "traj": out["traj"] * float("nan")}
-            return out
+            return out if module.training else change(module, out)
 
         module.net.forward = forward
         return module
 
     monkeypatch.setattr(mfp.build, "build_module", build_module)
+
+
+def test_nan_validation_metrics_say_the_model_diverged(compose_cfg, tmp_path, monkeypatch,
+                                                       caplog):
+    # weights that have become NaN: every validation prediction is NaN from epoch 1 on
+    change_eval_outputs(monkeypatch, lambda module, out: (
+        {**out, "traj": out["traj"] * float("nan")} if module.current_epoch >= 1 else out))
     with pytest.raises(ModelDivergedError, match="diverged at epoch 1") as err:
         # the default callbacks: checkpoints, early stopping, and a plot at the last epoch
         run(compose_cfg(["trainer.max_epochs=2"]))
@@ -189,22 +194,8 @@ def test_nan_validation_metrics_say_the_model_diverged(compose_cfg, tmp_path, mo
 
 def test_scores_that_ignore_the_scene_are_warned_about(compose_cfg, tmp_path, monkeypatch, caplog):
     # a network whose mode scores are the same for every scene (the input-independent collapse)
-    real_build_module = mfp.build.build_module
-
-    def build_module(cfg, datamodule, net, **kwargs):
-        module = real_build_module(cfg, datamodule, net, **kwargs)
-        real_forward = module.net.forward
-
-        def forward(batch):
-            out = real_forward(batch)
-            if not module.training:
-                out = {**out, "logits": torch.zeros_like(out["logits"])}
-            return out
-
-        module.net.forward = forward
-        return module
-
-    monkeypatch.setattr(mfp.build, "build_module", build_module)
+    change_eval_outputs(monkeypatch, lambda module, out: (
+        {**out, "logits": torch.zeros_like(out["logits"])}))
     run(compose_cfg(["trainer.max_epochs=1"]))
     m = json.loads((tmp_path / "run" / "metrics.json").read_text())
     assert m["val"]["val/score_spread"] == 0.0

@@ -4,6 +4,7 @@
 #   bash experiments/reproduce.sh synthetic   # Tables 4 + 5 + CV on the synthetic default, 3 seeds
 #   bash experiments/reproduce.sh av1_real    # the real Argoverse 1 subset: the recipe (3 seeds) and CV
 #   bash experiments/reproduce.sh av1_tables  # Tables 4 + 5 on av1_real at the quick budget, 3 seeds
+#   bash experiments/reproduce.sh av1_options # the recipe's options (EMA, mirror, ...) at the same budget, 3 seeds
 #   bash experiments/reproduce.sh av1_long    # the av1_real full model with a 4x budget (mfp_long)
 #   bash experiments/reproduce.sh ethucy      # ETH/UCY, five leave-one-out folds, best-of-20
 #   bash experiments/reproduce.sh corruption  # full model vs ablation_filter (and CV) under outliers
@@ -20,6 +21,7 @@ cd "$(dirname "$0")/.."
 LOGS=${REPRO_LOGS:-logs/repro}
 PY=${PYTHON:-$([ -x .venv/bin/python ] && echo .venv/bin/python || echo python)}  # make install's venv when there is one
 SEEDS=${SEEDS:-1,2,3}
+OPTIONS="option_ema,option_mirror,option_extra_targets,option_label_smoothing,option_warmup,option_input_scale"
 ROWS="full,ablation_filter,ablation_trend,ablation_tsam,ablation_ssam,ablation_patch_loss,attention_dense,attention_sparse,attention_weighted"
 FOLDS="eth,hotel,univ,zara1,zara2"
 AV1=${MFP_AV1_REAL:-../shared/data/argoverse1_dev/argoverse1_dev.tar.xz}
@@ -47,6 +49,14 @@ case "${1:-}" in
     # the quick budget (+experiment=av1_real_quick), 3 seeds, two jobs at a time with one thread
     # each (Hydra's joblib launcher); EPOCHS_AV1 overrides the quick recipe's epochs
     sweep=$(for r in ${ROWS//,/ } ablation_cv_anchor; do printf '[av1_real_quick,%s],' "$r"; done)
+    OMP_NUM_THREADS=1 $PY -m mfp.run -m "+experiment=${sweep%,}" \
+      data=av1_real data.root="$AV1" seed="$SEEDS" ${EPOCHS_AV1:+trainer.max_epochs=$EPOCHS_AV1} \
+      hydra/launcher=joblib hydra.launcher.n_jobs=2 paths.log_dir="$LOGS/av1_tables" || true
+    ;;
+  av1_options)
+    # each training option of the recipe (conf/experiment/option_*.yaml) on top of the quick
+    # budget, 3 seeds, the same launcher; the baseline is av1_tables' full-model row (`mfp`)
+    sweep=$(for r in ${OPTIONS//,/ }; do printf '[av1_real_quick,%s],' "$r"; done)
     OMP_NUM_THREADS=1 $PY -m mfp.run -m "+experiment=${sweep%,}" \
       data=av1_real data.root="$AV1" seed="$SEEDS" ${EPOCHS_AV1:+trainer.max_epochs=$EPOCHS_AV1} \
       hydra/launcher=joblib hydra.launcher.n_jobs=2 paths.log_dir="$LOGS/av1_tables" || true
@@ -115,5 +125,5 @@ for f in sorted(glob.glob(sys.argv[1] + "/av1_real/train/multiruns/*/*/metrics.j
       --readme README.md --figures docs/figures
     ;;
   *)
-    sed -n '2,12p' "$0"; exit 2 ;;
+    sed -n '2,13p' "$0"; exit 2 ;;
 esac

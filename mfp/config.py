@@ -92,6 +92,7 @@ class MFPNetSchema:
     num_agent_types: int = MISSING
     cv_anchor: bool = MISSING
     cv_window: int = MISSING
+    input_scale: list[float] | None = None  # divisors of the history features (null: none)
 
 
 @dataclass

@@ -4,6 +4,8 @@ backend: eager            # eager | compile (torch.compile, inductor) | onnxrunt
 threads: 2                # torch.set_num_threads (and onnxruntime intra-op threads)
 warmup: 10                # untimed forwards per batch size
 iters: 100                # timed forwards per batch size (median and p90 reported)
+rounds: 5                 # the timed forwards alternate between the runners in this many rounds, each
+                          # a run of consecutive calls of one runner (mfp/bench/timing.py)
 batch_sizes: [1, 32, 64]
 agents: 17                # scenes with >= 17 agents, cut to the target + 16 nearest; null: as they come
 sweep_agents: []          # e.g. [10, 25, 50, 100, 200, 300]: batch-1 latency vs agents, sweep.png

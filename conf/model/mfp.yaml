@@ -27,6 +27,7 @@ net:
   num_agent_types: 5     # agent classes of mfp.data.batch.AGENT_TYPES
   cv_anchor: true        # modes are offsets from the constant-velocity extrapolation
   cv_window: 5           # observed steps averaged for that velocity
+  input_scale: null      # divisors of x, y, vx, vy before the embedding, e.g. [20, 20, 5, 5] (option_input_scale)
 lr: 2.0e-3
 weight_decay: 1.0e-2
 warmup_ratio: 0.05

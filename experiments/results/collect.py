@@ -48,6 +48,7 @@ class BenchSummary(TypedDict):
     latency_ms: dict[str, dict[str, float]]  # {runner: {batch size: median ms}}
     main_runner: str              # `model[<backend>]`
     iters: int | None             # timed forwards per batch size (bench.iters)
+    rounds: int | None            # alternating rounds they ran in (bench.rounds; None: single calls)
     warmup: int | None            # untimed forwards before them (bench.warmup)
 
 
@@ -278,7 +279,8 @@ def _bench_summary(path: Path) -> BenchSummary | None:
         "backend": _get(b, "backend", "name"), "checkpoint": b.get("checkpoint"),
         "mean_agents": _get(b, "scenes", "mean_agents"), "load_avg": b.get("load_avg_start"),
         "latency_ms": {}, "main_runner": main,
-        "iters": _get(b, "config", "iters"), "warmup": _get(b, "config", "warmup")}
+        "iters": _get(b, "config", "iters"), "warmup": _get(b, "config", "warmup"),
+        "rounds": _get(b, "config", "rounds")}
     for bs, entry in (b.get("batches") or {}).items():
         for runner, stats in (entry.get("timings") or {}).items():
             if runner in (main, "model[eager]"):

@@ -223,12 +223,15 @@ def table3(runs: list[Job], blocks: Blocks, paper: dict, digits: int) -> list[Ta
 
 
 def _protocol(benches: list[Job]) -> str:
-    """'100 timed forwards after 10 warm-up ones', as each bench.json's config recorded it."""
-    def words(iters, warmup) -> str:
-        return (f"{iters if iters is not None else '`bench.iters`'} timed forwards after "
+    """'100 timed forwards in 5 alternating rounds after 10 warm-up ones', as each bench.json's
+    config recorded it (a bench from before `bench.rounds` alternated single calls)."""
+    def words(iters, warmup, rounds) -> str:
+        order = f" in {rounds} alternating rounds" if rounds is not None else ""
+        return (f"{iters if iters is not None else '`bench.iters`'} timed forwards{order} after "
                 f"{warmup if warmup is not None else '`bench.warmup`'} warm-up ones")
 
-    protocols = dict.fromkeys((r["bench"]["iters"], r["bench"]["warmup"]) for r in benches)
+    protocols = dict.fromkeys((r["bench"]["iters"], r["bench"]["warmup"], r["bench"].get("rounds"))
+                              for r in benches)
     return " / ".join(words(*p) for p in protocols)
 
 

@@ -9,8 +9,9 @@ Protocol (fixed; its knobs are conf/bench/default.yaml, passed in as composed by
   agents with no padding (`scenes`); `agents: null` takes scenes as they come.
 - Per batch size: `warmup` untimed forwards, then `iters` timed forwards, each timed on its
   own; median and p90 latency, scenes/s = B / median (`timing`). Models passed in `others`
-  (variants, baselines) are timed in the same loop, round-robin per iteration, so machine load
-  hits every model alike and the reported ratios are side by side.
+  (variants, baselines) are timed in the same loop, in `rounds` alternating rounds of
+  consecutive calls per model, so machine load hits every model alike and the reported ratios
+  are side by side, while no model pays for the previous one's footprint.
 - Backends (`backends`): eager, torch.compile (each batch size compiles on its first call,
   reported as `compile_s`, never as latency), onnxruntime (an ONNX export run in a session),
   aoti (an AOTInductor package compiled once for every shape, its compile time reported apart);

@@ -21,7 +21,7 @@ from mfp.data.batch import Scene, SceneBatch, collate_scenes
 from mfp.runtime import malloc_state
 
 # the keys of the `bench` config group that the protocol reads (conf/bench/default.yaml)
-KEYS = ("backend", "threads", "warmup", "iters", "batch_sizes", "agents", "sweep_agents",
+KEYS = ("backend", "threads", "warmup", "iters", "rounds", "batch_sizes", "agents", "sweep_agents",
         "sweep_iters", "train", "train_batch", "train_iters", "train_dt", "bf16", "onnx_path",
         "aoti_path", "compile_mode", "compile_freezing", "compile_cpp_wrapper", "onnx_spinning")
 
@@ -69,17 +69,17 @@ def _time_batch(runners: dict[str, Runner], batch: SceneBatch, cfg: Mapping,
     dropped, and the others timed again without it."""
     backend = backend_info["name"]
     entry: dict = {"shape": list(batch.hist.shape[:2])}
-    warmup, iters = int(cfg["warmup"]), int(cfg["iters"])
+    warmup, iters, rounds = int(cfg["warmup"]), int(cfg["iters"]), int(cfg["rounds"])
     try:
         if backend == "compile":  # compile time is not latency: report it apart
             first_calls(runners, batch, entry, backend_info)
-        entry["timings"] = time_runners(runners, batch, warmup, iters)
+        entry["timings"] = time_runners(runners, batch, warmup, iters, rounds)
     except Exception as err:
         if backend == "eager" or f"model[{backend}]" not in runners:
             raise
         backend_info["error"] = error_text(err)
         runners.pop(f"model[{backend}]")
-        entry["timings"] = time_runners(runners, batch, warmup, iters)
+        entry["timings"] = time_runners(runners, batch, warmup, iters, rounds)
     return entry
 
 

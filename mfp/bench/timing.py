@@ -1,9 +1,14 @@
-"""The timing loop: every forward timed on its own, round-robin over the models compared.
+"""The timing loop: every forward timed on its own, in alternating rounds over the models compared.
 
 Each call is timed with `time.perf_counter` under `torch.inference_mode()`. Several runners
-share one loop: iteration i runs every runner once, in an order rotated by i, so load on a
-shared machine hits every model alike and their ratios are side by side. Reported: median,
-p90 and min latency, and scenes/s = batch size / median.
+share one loop of `rounds` rounds: in each round every runner, in an order rotated by the
+round, makes `REWARM` untimed calls and then its share of the timed calls in a row. Load on a
+shared machine therefore hits every model alike and their ratios stay side by side, while each
+timed call follows a call of the same model, as it does in deployment. Alternating single calls
+instead (`rounds=iters`) makes each call pay for the previous model's footprint: on the 2-core
+AMD EPYC we measure on, eager batch-1 latency read about 2x its alone value beside an
+AOTInductor runner timed that way. Reported: median, p90 and min latency, and
+scenes/s = batch size / median.
 """
 
 from __future__ import annotations
@@ -31,19 +36,29 @@ def latency_stats(times_s: list[float], batch_size: int) -> dict:
             "iters": len(times_ms)}
 
 
+REWARM = 2  # untimed calls of a runner at the start of each of its rounds
+
+
 def time_runners(runners: Mapping[str, Runner], batch: SceneBatch, warmup: int,
-                 iters: int) -> dict[str, dict]:
-    """`warmup` untimed calls of each runner, then `iters` timed rounds over all of them."""
+                 iters: int, rounds: int = 5) -> dict[str, dict]:
+    """`warmup` untimed calls of each runner, then `iters` timed calls of each in `rounds`
+    alternating rounds (module docstring); `rounds` is clamped to 1..iters."""
     names = list(runners)
+    rounds = max(1, min(int(rounds), int(iters)))
     times: dict[str, list[float]] = {n: [] for n in names}
     with torch.inference_mode():
         for _ in range(warmup):
             for n in names:
                 runners[n](batch)
-        for i in range(iters):
+        for r in range(rounds):
+            share = iters // rounds + (r < iters % rounds)  # the calls of this round
             for j in range(len(names)):
-                n = names[(i + j) % len(names)]
-                t0 = time.perf_counter()
-                runners[n](batch)
-                times[n].append(time.perf_counter() - t0)
+                n = names[(r + j) % len(names)]
+                run = runners[n]
+                for _ in range(REWARM if len(names) > 1 else 0):
+                    run(batch)
+                for _ in range(share):
+                    t0 = time.perf_counter()
+                    run(batch)
+                    times[n].append(time.perf_counter() - t0)
     return {n: latency_stats(times[n], batch.batch_size) for n in names}

@@ -28,6 +28,11 @@ Choices, and how they differ from reading the scene afresh with j as target:
   (`full_future`, default) or at least at the last one (the endpoint every metric needs).
   `max_per_scene` keeps a random subset of them per scene and batch (None: all), which bounds the
   batch growth: a batch of B scenes becomes B + (number of expanded targets) scenes.
+- `min_travel` (m, off by default) keeps only agents whose last future position lies at least
+  that far from their current one. Data sets pick their official targets among moving agents,
+  neighbours are often parked: on av1_real none of 1,304 sampled training targets moves less
+  than 1 m over its 3 s future (the 10th percentile moves 11 m), but 46 % of the fully observed
+  neighbours do. Without the rule about half the extra targets teach the model to stand still.
 - Features past x, y, vx, vy (F > 4) are carried unchanged, as `rotate_batch` does.
 """
 
@@ -67,18 +72,23 @@ class TargetExpansion:
             module sets them, and heading_min_dist, to its source's (`follow`).
         heading_min_dist: the heading rule (m) of `mfp.data.frames.estimate_heading`.
         agent_types: names from AGENT_TYPES that may become targets (None: every type).
+        min_travel: metres from the current to the last future position an agent needs (None:
+            no rule), so stationary neighbours stay neighbours only.
     """
 
     def __init__(self, min_hist: int | None = None, full_future: bool = True,
                  max_per_scene: int | None = None, radius: float | None = None,
                  max_neighbors: int | None = None, heading_min_dist: float = 0.5,
-                 agent_types: Sequence[str] | None = None):
+                 agent_types: Sequence[str] | None = None, min_travel: float | None = None):
         if min_hist is not None and int(min_hist) < 1:
             raise ValueError(f"data.extra_targets.min_hist must be at least 1 (or null: every "
                              f"history step), got {min_hist}")
         if max_per_scene is not None and int(max_per_scene) < 1:
             raise ValueError(f"data.extra_targets.max_per_scene must be at least 1 (or null: every "
                              f"eligible agent), got {max_per_scene}")
+        if min_travel is not None and not float(min_travel) >= 0:
+            raise ValueError(f"data.extra_targets.min_travel must be a distance >= 0 in metres (or "
+                             f"null: no rule), got {min_travel}")
         unknown = sorted(set(agent_types or ()) - set(AGENT_TYPES))
         if unknown:
             raise ValueError(f"data.extra_targets.agent_types has {unknown}, not among {AGENT_TYPES}")
@@ -88,6 +98,7 @@ class TargetExpansion:
         self.radius = None if radius is None else float(radius)
         self.max_neighbors = None if max_neighbors is None else int(max_neighbors)
         self.heading_min_dist = float(heading_min_dist)
+        self.min_travel = None if min_travel is None else float(min_travel)
         self.type_ids = (None if agent_types is None
                          else torch.tensor([AGENT_TYPES.index(t) for t in agent_types]))
 
@@ -110,6 +121,9 @@ class TargetExpansion:
         ok &= batch.fut_mask.all(-1) if self.full_future else batch.fut_mask[:, :, -1]
         if self.type_ids is not None:
             ok &= torch.isin(batch.agent_type, self.type_ids)
+        if self.min_travel is not None:
+            travel = torch.linalg.vector_norm(batch.fut[:, :, -1] - batch.hist[:, :, -1, :2], dim=-1)
+            ok &= batch.fut_mask[:, :, -1] & (travel >= self.min_travel)
         ok[:, 0] = False
         return ok
 

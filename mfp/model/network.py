@@ -23,6 +23,10 @@ Open choices resolved (beyond those in each part's docstring):
   the paper's literal reading). The paper says only "MLPs decode the trajectories"; anchoring
   is a reparameterisation of that output, not another component: without it, the default
   training budget (a few CPU minutes) ends before the model matches constant velocity.
+- `input_scale` (off by default; not in the paper) divides the history features by fixed
+  per-feature scales before the embedding MLP, so that layer sees inputs of order one whatever
+  the data set's units: a reparameterisation of its first layer, which changes how fast the
+  optimiser moves it. The constant-velocity anchor reads the raw velocities.
 - Agent classes enter as a learnable type embedding added to each agent node before social
   attention (the paper speaks of "heterogeneous agents" but gives no mechanism), and the
   target gets a learnable flag embedding so the social layers can tell it apart from
@@ -35,6 +39,8 @@ Open choices resolved (beyond those in each part's docstring):
 """
 
 from __future__ import annotations
+
+from collections.abc import Sequence
 
 import torch
 from torch import Tensor, nn
@@ -79,9 +85,18 @@ class MFPNet(nn.Module):
         dropout: float = 0.1,
         cv_anchor: bool = True,
         cv_window: int = 5,
+        input_scale: Sequence[float] | None = None,
         dt: float = 0.1,
     ) -> None:
         super().__init__()
+        if input_scale is not None:
+            scale = torch.tensor([float(v) for v in input_scale], dtype=torch.float32)
+            if scale.shape != (in_features,) or not bool((scale > 0).all()):
+                raise ValueError(f"input_scale must hold {in_features} positive divisors (one per "
+                                 f"history feature: x, y, vx, vy), got {list(input_scale)}")
+            self.register_buffer("input_scale", scale, persistent=False)
+        else:
+            self.input_scale = None
         self.cv_anchor, self.cv_window = bool(cv_anchor), int(cv_window)
         self.register_buffer("horizon", dt * torch.arange(1, t_f + 1, dtype=torch.float32),
                              persistent=False)
@@ -120,7 +135,8 @@ class MFPNet(nn.Module):
                 "(its timing, conf/data/*.yaml) and in_features is model.net.in_features: "
                 "build the network with mfp.build.build_net from the data's config.")
         steps_valid = hist_mask.reshape(b * a, t_h)
-        e = self.filter(self.embed(hist.reshape(b * a, t_h, f), steps_valid))
+        feats = hist if self.input_scale is None else hist / self.input_scale
+        e = self.filter(self.embed(feats.reshape(b * a, t_h, f), steps_valid))
         nodes = self.temporal(e, steps_valid).view(b, a, -1)
         nodes = nodes + self.type_embed(batch.agent_type)
         nodes.select(1, 0).add_(self.target_embed)  # the target flag (agent 0 only)

@@ -135,6 +135,21 @@ def test_agent_types_and_history_filters(shared):
         TargetExpansion(max_per_scene=0)
 
 
+def test_min_travel_keeps_only_agents_that_move_that_far(shared):
+    """On real Argoverse 1 scenes: the rule drops the parked neighbours and keeps the movers,
+    by the distance from each agent's current to its last future position."""
+    batch = collate_scenes([o for o, _, _ in _reader_scenes(shared, radius=50.0)])
+    everyone = TargetExpansion().eligible(batch)
+    travel = (batch.fut[:, :, -1] - batch.hist[:, :, -1, :2]).norm(dim=-1)
+    moving = TargetExpansion(min_travel=5.0).eligible(batch)
+    assert torch.equal(moving, everyone & (travel >= 5.0))
+    assert 0 < int(moving.sum()) < int(everyone.sum())  # these scenes have both kinds
+    assert torch.equal(TargetExpansion(min_travel=0.0).eligible(batch), everyone)
+    for bad in (-1.0, float("nan")):
+        with pytest.raises(ValueError, match="min_travel"):
+            TargetExpansion(min_travel=bad)
+
+
 def test_concat_keeps_every_scene_once(small_source, tmp_path):
     dm = TrajectoryDataModule(small_source, cache_dir=tmp_path, batch_size=8, progress=False)
     dm.prepare_data()

@@ -173,16 +173,17 @@ def corruption_logs(root: Path) -> Path:
 
 def bench_job(root: Path, name: str, checkpoint: Path | None, median_ms: dict[str, float], *,
               backend: str = "eager", report: str | None = "bench.json",
-             iters: int = 100, warmup: int = 10) -> Path:
+             iters: int = 100, warmup: int = 10, rounds: int | None = None) -> Path:
     """A `task=bench` job: bench.json (median ms per batch size of `model[<backend>]`, of
-    `iters` timed forwards after `warmup` untimed ones) and, unless `report` is None, the
+    `iters` timed forwards in `rounds` rounds after `warmup` untimed ones) and, unless `report` is None, the
     metrics.json that names it."""
     d = root / name
     (d / ".hydra").mkdir(parents=True)
     (d / ".hydra" / "config.yaml").write_text(yaml.safe_dump({"task": "bench", "run_name": "mfp"}))
     bench = {"torch": "2.13.0", "threads": 2, "cpu": {"model": "Test CPU"},
              "backend": {"name": backend}, "scenes": {"mean_agents": 17.0},
-             "config": {"iters": iters, "warmup": warmup, "backend": backend},
+             "config": {"iters": iters, "warmup": warmup, "backend": backend,
+                        **({"rounds": rounds} if rounds is not None else {})},
              "batches": {bs: {"timings": {f"model[{backend}]": {"median_ms": ms}}}
                          for bs, ms in median_ms.items()}}
     if checkpoint is not None:

@@ -111,10 +111,10 @@ def test_table3_reads_bench_json_and_the_timed_checkpoint(paper, tmp_path):
 
 def test_table3_states_each_timing_protocol(paper, tmp_path):
     bench_job(tmp_path, "a", None, {"1": 1.0}, iters=100, warmup=10)
-    bench_job(tmp_path, "b", None, {"1": 1.0}, iters=20, warmup=2)
+    bench_job(tmp_path, "b", None, {"1": 1.0}, iters=20, warmup=2, rounds=5)
     t3 = build_tables(collect_runs(tmp_path), paper)["table3"]
-    assert ("medians of 100 timed forwards after 10 warm-up ones / 20 timed forwards after 2 "
-            "warm-up ones (mfp/bench)") in t3
+    assert ("medians of 100 timed forwards after 10 warm-up ones / 20 timed forwards in 5 "
+            "alternating rounds after 2 warm-up ones (mfp/bench)") in t3
 
 
 def test_table3_beside_a_compiled_backend_shows_eager_too(paper, tmp_path):

@@ -183,3 +183,23 @@ def test_forward_has_no_data_dependent_control_flow(scene) -> None:
     other_args = (other.hist, other.hist_mask, other.agent_mask, other.agent_type)
     for got, want in zip(exported.module()(*other_args), wrapped(*other_args), strict=True):
         torch.testing.assert_close(got, want, atol=1e-5, rtol=1e-5)
+
+
+def test_input_scale_reparameterises_the_embedding_first_layer(scene) -> None:
+    """Dividing the history features by `input_scale` is the same network as the unscaled one
+    whose first embedding layer has its input columns divided by the scales; the CV anchor
+    still reads the raw velocities, and the scales are config, not checkpoint state."""
+    scale = [20.0, 20.0, 5.0, 5.0]
+    batch = collate_scenes([scene(a, 20, 30, seed=a) for a in (3, 8)])
+    scaled, plain = _net(input_scale=scale), _net()
+    assert scaled.state_dict().keys() == plain.state_dict().keys()
+    with torch.no_grad():
+        plain.embed.mlp[0].weight.div_(torch.tensor(scale))
+    _close(scaled(batch), plain(batch), atol=1e-4)
+    assert not torch.allclose(_net(input_scale=scale)(batch)["traj"], _net()(batch)["traj"])
+
+
+@pytest.mark.parametrize("bad", [[20.0, 20.0, 5.0], [20.0, 0.0, 5.0, 5.0], [1, 1, 1, -1]])
+def test_input_scale_needs_one_positive_divisor_per_feature(bad) -> None:
+    with pytest.raises(ValueError, match="input_scale must hold 4 positive divisors"):
+        _net(input_scale=bad)

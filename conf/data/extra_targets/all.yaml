@@ -9,3 +9,4 @@ min_hist: null         # observed history steps a new target needs (null: all T_
 full_future: true      # every future step valid (false: the last one suffices)
 max_per_scene: null    # a random subset of at most this many per scene and batch (null: all)
 agent_types: null      # e.g. [vehicle, ego] (names of mfp.data.batch.AGENT_TYPES; null: any)
+min_travel: null       # metres from the current to the last future position (null: any; parked cars pass)

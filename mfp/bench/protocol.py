@@ -125,9 +125,20 @@ def run_bench(net: nn.Module, scenes, cfg: Mapping, out_dir: str | Path,
         meta: extra top-level keys of bench.json (task=bench: the checkpoint and experiment).
     """
     check_config(cfg)
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    # the bench's thread count is its own: a caller (a notebook, a test session) gets its own
+    # back, or every later forward in that process would run at the bench's count
+    previous = torch.get_num_threads()
     torch.set_num_threads(int(cfg["threads"]))
+    try:
+        return _run(net, scenes, cfg, Path(out_dir), others, meta)
+    finally:
+        torch.set_num_threads(previous)
+
+
+def _run(net: nn.Module, scenes, cfg: Mapping, out_dir: Path,
+         others: Mapping[str, nn.Module] | None, meta: Mapping | None) -> dict:
+    """`run_bench` at the bench's thread count."""
+    out_dir.mkdir(parents=True, exist_ok=True)
     scenes = scenes if isinstance(scenes, list) else list(scenes)
     pool = scenes_with_agents(scenes, cfg["agents"])
     others = {k: m.eval() for k, m in (others or {}).items()}

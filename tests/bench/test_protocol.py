@@ -20,7 +20,13 @@ def test_bench_writes_well_formed_json(small_net, bench_cfg, scenes, tmp_path) -
               "cv": ConstantVelocity(t_f=30, num_modes=6)}
     cfg = bench_cfg("bf16=true", "train=true", "train_batch=4", "train_iters=2", "train_dt=0.1",
                     "sweep_agents=[3,70]", "sweep_iters=2")
-    report = run_bench(net, scenes, cfg, tmp_path, others=others, meta={"experiment": "tiny"})
+    callers_threads = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        report = run_bench(net, scenes, cfg, tmp_path, others=others, meta={"experiment": "tiny"})
+        assert torch.get_num_threads() == 2  # the caller's count is back after the bench's 1
+    finally:
+        torch.set_num_threads(callers_threads)
     on_disk = json.loads((tmp_path / "bench.json").read_text())
     assert on_disk == json.loads(json.dumps(report))
     assert on_disk["experiment"] == "tiny" and on_disk["config"] == cfg

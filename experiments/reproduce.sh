@@ -99,13 +99,13 @@ print(m["run_name"], m["seed"], m.get("best_checkpoint") or "-")' "$m")
     fi
     ;;
   bench|figures)
-    # the trained av1_real full model (the first finished seed)
+    # the trained av1_real recipe (the first finished seed of the av1_real section)
     ckpt=$($PY -c 'import glob, json, sys
-for f in sorted(glob.glob(sys.argv[1] + "/av1_real/train/multiruns/*/*/metrics.json")):
+for f in sorted(glob.glob(sys.argv[1] + "/av1_real/train/**/metrics.json", recursive=True)):
     m = json.load(open(f))
-    if m["run_name"] == "mfp" and m.get("status") == "ok":
+    if m["run_name"] == "av1_real" and m.get("status") == "ok" and m.get("best_checkpoint"):
         print(m["best_checkpoint"]); break' "$LOGS")
-    [ -n "$ckpt" ] || { echo "no finished av1_real full-model run under $LOGS; run the av1_real section first" >&2; exit 1; }
+    [ -n "$ckpt" ] || { echo "no finished av1_real recipe run under $LOGS; run the av1_real section first" >&2; exit 1; }
     if [ "$1" = bench ]; then
       # run it on an idle machine: 2 threads, eager and torch.compile side by side (each also
       # under bf16 autocast), the three other attention mechanisms timed in the same loop

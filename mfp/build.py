@@ -9,6 +9,7 @@ from defaults that live once, in `conf/`.
 from __future__ import annotations
 
 import inspect
+import os
 import uuid
 from collections.abc import Sequence
 from pathlib import Path
@@ -154,13 +155,24 @@ def build_loggers(cfg: DictConfig, out: Path, resume_id: str | None = None,
 
 
 def _wandb_id(out: Path) -> str:
-    """A unique run id per job, remembered in the run directory so a resume reuses it."""
+    """A unique run id per job, remembered in the run directory so a resume reuses it.
+
+    Every DDP rank builds its loggers, so several processes may ask at once: the id is written
+    to a file of its own and hard-linked into place, which succeeds for exactly one of them
+    with the whole id in it; the others read that one."""
     path = out / "wandb_id.txt"
     if path.exists():
         return path.read_text().strip()
-    run_id = uuid.uuid4().hex[:12]
     out.mkdir(parents=True, exist_ok=True)
-    path.write_text(run_id)
+    run_id = uuid.uuid4().hex[:12]
+    mine = out / f".wandb_id.{run_id}"
+    mine.write_text(run_id)
+    try:
+        os.link(mine, path)
+    except FileExistsError:
+        run_id = path.read_text().strip()
+    finally:
+        mine.unlink()
     return run_id
 
 

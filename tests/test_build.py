@@ -81,3 +81,17 @@ def test_the_patch_loss_scale_is_the_spread_of_the_training_futures(tiny):
 def test_the_trainer_writes_checkpoints_atomically(tiny):
     trainer = build_trainer(tiny(), callbacks=[], loggers=[])
     assert isinstance(trainer.strategy.checkpoint_io, AtomicCheckpointIO)
+
+
+def test_concurrent_ranks_agree_on_one_wandb_id(tmp_path):
+    """Every DDP rank builds its loggers: processes asking at once all get the one id on disk,
+    and a resumed job reads it back."""
+    from concurrent.futures import ProcessPoolExecutor
+
+    from mfp.build import _wandb_id
+
+    with ProcessPoolExecutor(4) as pool:
+        ids = list(pool.map(_wandb_id, [tmp_path] * 16))
+    assert len(set(ids)) == 1 and (tmp_path / "wandb_id.txt").read_text() == ids[0]
+    assert _wandb_id(tmp_path) == ids[0]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["wandb_id.txt"]  # no leftovers

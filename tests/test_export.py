@@ -179,8 +179,10 @@ def test_aoti_bench_backend_times_the_package_beside_eager(aoti_exported, scenes
         timings = report["batches"][bs]["timings"]
         assert set(timings) == {"model[aoti]", "model[eager]"}
         assert timings["model[aoti]"]["median_ms"] > 0
-    # dynamic axes: the agent sweep runs on the same package
+    # dynamic axes: the agent sweep runs the same package beside eager, and fits both
     assert [r["agents"] for r in report["sweep"]["rows"]] == [2, 6]
+    assert all(set(r["timings"]) == {"model[aoti]", "model[eager]"} for r in report["sweep"]["rows"])
+    assert set(report["sweep"]["fit"]) == {"model[aoti]", "model[eager]"}
     assert "model[aoti]" in format_table(report)
 
 

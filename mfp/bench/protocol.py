@@ -101,14 +101,27 @@ def _add_work(entry: dict, batch: SceneBatch, nets: Mapping[str, nn.Module],
                                          for k, v in entry["timings"].items()}
 
 
-def agent_sweep(runner: Runner, scenes: Sequence[Scene], counts: Sequence[int], iters: int,
-                warmup: int, out_dir: Path) -> dict:
-    """Batch-1 latency of one scene grown (or cut) to each agent count, and its plot."""
+def power_law(agents: Sequence[int], ms: Sequence[float]) -> dict:
+    """Least-squares fit of `ms = scale_ms * agents ** exponent` in log-log space."""
+    exponent, log_scale = np.polyfit(np.log(agents), np.log(ms), 1)
+    return {"exponent": round(float(exponent), 3), "scale_ms": round(float(np.exp(log_scale)), 4)}
+
+
+def agent_sweep(runners: Mapping[str, Runner], scenes: Sequence[Scene], counts: Sequence[int],
+                iters: int, warmup: int, rounds: int, out_dir: Path) -> dict:
+    """Batch-1 latency of one scene grown (or cut) to each agent count, every runner timed side
+    by side; the peak RSS after each count; per runner a power-law fit over the counts (with
+    at least two of them); and the plot."""
     rows = []
     for n in counts:
         batch = collate_scenes([grown_scene(scenes, int(n))])
-        rows.append({"agents": int(n), **time_runners({"m": runner}, batch, warmup, iters)["m"]})
-    return {"rows": rows, "plot": str(plot_sweep(rows, out_dir / "sweep.png"))}
+        rows.append({"agents": int(n), "timings": time_runners(runners, batch, warmup, iters, rounds),
+                     "peak_rss_mb": round(peak_rss_mb(), 1)})
+    fit = {}
+    if len({r["agents"] for r in rows}) >= 2:
+        fit = {name: power_law([r["agents"] for r in rows],
+                               [r["timings"][name]["median_ms"] for r in rows]) for name in runners}
+    return {"rows": rows, "fit": fit, "plot": str(plot_sweep(rows, fit, out_dir / "sweep.png"))}
 
 
 def run_bench(net: nn.Module, scenes, cfg: Mapping, out_dir: str | Path,
@@ -169,12 +182,14 @@ def _run(net: nn.Module, scenes, cfg: Mapping, out_dir: Path,
     if cfg["bf16"]:
         report["bf16"] = bf16_effect(net, pool)
     if cfg["sweep_agents"]:
-        # compile would recompile for every agent count: the sweep times eager then
+        # eager beside the backend; compile (static shapes) would recompile for every count
         backend = backend_info["name"]
-        sweep_runner = runners.get(f"model[{backend}]") if backend != "compile" else None
-        report["sweep"] = agent_sweep(sweep_runner or eager_runner(net), scenes,
-                                      cfg["sweep_agents"], int(cfg["sweep_iters"]),
-                                      max(2, int(cfg["warmup"]) // 2), out_dir)
+        sweep_runners = {"model[eager]": runners.get("model[eager]") or eager_runner(net)}
+        if backend != "compile" and f"model[{backend}]" in runners:
+            sweep_runners[f"model[{backend}]"] = runners[f"model[{backend}]"]
+        report["sweep"] = agent_sweep(sweep_runners, scenes, cfg["sweep_agents"],
+                                      int(cfg["sweep_iters"]), max(2, int(cfg["warmup"]) // 2),
+                                      int(cfg["rounds"]), out_dir)
     if cfg["train"]:
         report["train"] = {"model": train_throughput(
             net, make_batch(pool, int(cfg["train_batch"])), int(cfg["train_iters"]),

@@ -66,13 +66,21 @@ def format_table(report: dict) -> str:
         lines.append(f"train (forward+backward): {t['median_ms']:.1f} ms median, "
                      f"{t['scenes_per_s']:.0f} scenes/s")
     if "sweep" in report:
-        pts = ", ".join(f"{r['agents']}: {r['median_ms']:.2f}" for r in report["sweep"]["rows"])
-        lines.append(f"agent sweep (batch 1, median ms): {pts} -> {report['sweep']['plot']}")
+        sweep = report["sweep"]
+        for name in sweep["rows"][0]["timings"]:
+            pts = ", ".join(f"{r['agents']}: {r['timings'][name]['median_ms']:.2f}"
+                            for r in sweep["rows"])
+            fit = sweep["fit"].get(name)
+            law = f"; ~ agents^{fit['exponent']:.2f}" if fit else ""
+            lines.append(f"agent sweep {name} (batch 1, median ms): {pts}{law}")
+        lines.append(f"agent sweep: peak RSS {sweep['rows'][-1]['peak_rss_mb']} MB after "
+                     f"{sweep['rows'][-1]['agents']} agents -> {sweep['plot']}")
     return "\n".join(lines)
 
 
-def plot_sweep(rows: Sequence[dict], path: Path) -> Path:
-    """Batch-1 latency (median and p90) against agents per scene, as a PNG."""
+def plot_sweep(rows: Sequence[dict], fit: dict, path: Path) -> Path:
+    """Batch-1 median latency of every runner against agents per scene, log-log, with each
+    runner's fitted power law, as a PNG."""
     import matplotlib  # heavy, and only the sweep plots
 
     matplotlib.use("Agg")
@@ -80,11 +88,17 @@ def plot_sweep(rows: Sequence[dict], path: Path) -> Path:
 
     fig, ax = plt.subplots(figsize=(5, 3.5))
     xs = [r["agents"] for r in rows]
-    ax.plot(xs, [r["median_ms"] for r in rows], "o-", label="median")
-    ax.plot(xs, [r["p90_ms"] for r in rows], "--", alpha=0.6, label="p90")
+    for name in rows[0]["timings"]:
+        line, = ax.plot(xs, [r["timings"][name]["median_ms"] for r in rows], "o-", label=name)
+        if name in fit:
+            law = fit[name]
+            ax.plot(xs, [law["scale_ms"] * x ** law["exponent"] for x in xs], ":",
+                    color=line.get_color(), label=f"~ agents^{law['exponent']:.2f}")
+    ax.set_xscale("log")
+    ax.set_yscale("log")
     ax.set_xlabel("agents per scene")
-    ax.set_ylabel("latency, one scene (ms)")
-    ax.grid(alpha=0.3)
+    ax.set_ylabel("median latency, one scene (ms)")
+    ax.grid(alpha=0.3, which="both")
     ax.legend()
     fig.tight_layout()
     fig.savefig(path, dpi=120)

@@ -56,7 +56,11 @@ def test_bench_writes_well_formed_json(small_net, bench_cfg, scenes, tmp_path) -
     assert {"fp32", "bf16"} <= set(on_disk["bf16"]) and on_disk["bf16"]["scenes"] > 0
     assert np.isfinite(on_disk["bf16"]["bf16"]["minFDE_6"])
     assert on_disk["train"]["model"]["median_ms"] > 0
-    assert [r["agents"] for r in on_disk["sweep"]["rows"]] == [3, 70]
+    sweep = on_disk["sweep"]
+    assert [r["agents"] for r in sweep["rows"]] == [3, 70]
+    assert all(set(r["timings"]) == {"model[eager]"} and r["peak_rss_mb"] > 0
+               for r in sweep["rows"])
+    assert set(sweep["fit"]) == {"model[eager]"} and np.isfinite(sweep["fit"]["model[eager]"]["exponent"])
     assert (tmp_path / "sweep.png").stat().st_size > 0
 
 
@@ -131,3 +135,28 @@ def test_compile_backend_with_bf16_times_a_compiled_autocast_graph(small_net, be
     assert entry["compile_bf16_s"] >= 0, report["backend"]
     assert set(entry["timings"]) == {"model[compile]", "model[compile-bf16]", "model[eager]",
                                      "model[eager-bf16]"}
+
+
+def test_power_law_recovers_an_exact_one():
+    from mfp.bench.protocol import power_law
+
+    agents = [10, 25, 100, 300]
+    fit = power_law(agents, [0.5 * n ** 1.3 for n in agents])
+    assert fit == {"exponent": pytest.approx(1.3, abs=1e-3), "scale_ms": pytest.approx(0.5, rel=1e-3)}
+
+
+def test_agent_sweep_times_every_runner_side_by_side(small_net, scenes, tmp_path) -> None:
+    from mfp.bench.protocol import agent_sweep
+
+    nets = {"model[eager]": small_net(), "model[other]": small_net(temporal_attention="dense")}
+    sweep = agent_sweep(nets, scenes, [4, 12], iters=2, warmup=1, rounds=2, out_dir=tmp_path)
+    assert [r["agents"] for r in sweep["rows"]] == [4, 12]
+    assert all(set(r["timings"]) == set(nets) for r in sweep["rows"])
+    assert set(sweep["fit"]) == set(nets)
+    assert "model[other] (batch 1, median ms)" in format_table(
+        {"cpu": {"model": "x", "fp32_peak_gflops": 1, "peak_assumption": "-"}, "threads": 1,
+         "torch": "-", "load_avg_start": [0], "load_avg_end": [0], "backend": {"name": "eager"},
+         "batches": {}, "parameters": {}, "peak_rss_mb": 1, "sweep": sweep})
+    one = agent_sweep({"m": small_net()}, scenes, [4], iters=1, warmup=0, rounds=1,
+                      out_dir=tmp_path)
+    assert one["fit"] == {}  # one count fits no law

@@ -107,14 +107,22 @@ for f in sorted(glob.glob(sys.argv[1] + "/av1_real/train/**/metrics.json", recur
         print(m["best_checkpoint"]); break' "$LOGS")
     [ -n "$ckpt" ] || { echo "no finished av1_real recipe run under $LOGS; run the av1_real section first" >&2; exit 1; }
     if [ "$1" = bench ]; then
-      # run it on an idle machine: 2 threads, eager and torch.compile side by side (each also
-      # under bf16 autocast), the three other attention mechanisms timed in the same loop
-      # (random weights; only their speed counts), training throughput and the agent sweep
-      $PY -m mfp.run task=bench data=av1_real data.root="$AV1" ckpt_path="$ckpt" \
-        bench.backend="${BENCH_BACKEND:-compile}" 'bench.batch_sizes=[1,32,64]' \
-        bench.bf16=true bench.train=true 'bench.sweep_agents=[10,25,50,100,200,300]' \
-        '+bench.variants={dense: {temporal_attention: dense, spatial_attention: dense}, sparse: {temporal_attention: sparse, spatial_attention: sparse}, weighted: {temporal_attention: weighted, spatial_attention: weighted}}' \
-        paths.log_dir="$LOGS/bench"
+      # run it on an idle machine, 2 threads: one task=bench per backend (BENCH_BACKENDS), each
+      # in its own process and beside eager, so one row of Table 3 per backend. The first also
+      # times eager under bf16 autocast (and its accuracy), the three other attention mechanisms
+      # (random weights; only their speed counts), training throughput and the agent sweep.
+      first=1
+      for backend in ${BENCH_BACKENDS:-aoti compile onnxruntime}; do
+        extras=()
+        if [ "$first" = 1 ]; then
+          extras=(bench.bf16=true bench.train=true 'bench.sweep_agents=[10,25,50,100,200,300]'
+                  '+bench.variants={dense: {temporal_attention: dense, spatial_attention: dense}, sparse: {temporal_attention: sparse, spatial_attention: sparse}, weighted: {temporal_attention: weighted, spatial_attention: weighted}}')
+        fi
+        first=0
+        $PY -m mfp.run task=bench data=av1_real data.root="$AV1" ckpt_path="$ckpt" \
+          bench.backend="$backend" 'bench.batch_sizes=[1,32,64]' "${extras[@]}" \
+          paths.log_dir="$LOGS/bench" || true
+      done
     else
       $PY -m mfp.run task=plot data=av1_real data.root="$AV1" ckpt_path="$ckpt" \
         plot.num_scenes=4 plot.cols=2 paths.log_dir="$LOGS/figures"

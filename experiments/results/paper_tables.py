@@ -190,10 +190,11 @@ def table3(runs: list[Job], blocks: Blocks, paper: dict, digits: int) -> list[Ta
         return []
     p = paper.get("table3") or {}
     t = Table("Table 3: model efficiency — latency of one scene (batch 1) and minFDE_6",
-              ["Method", "Category", "Inference time (ms)", "minFDE_6", "Hardware", "Source"])
+              ["Method", "Category", "Inference time (ms)", "minFDE_6", "Hardware", "Source",
+               "Operators / forward (eager, batch 1)", "% of fp32 peak (largest batch)"])
     for row in p.get("rows") or []:
         t.add([row["method"], row.get("category", ""), fmt_paper(row.get("inference_ms")),
-               fmt_paper(row.get("minFDE_6")), "not stated in the paper", "paper"])
+               fmt_paper(row.get("minFDE_6")), "not stated in the paper", "paper", DASH, DASH])
     t.rule()
     by_dir = {r["dir"]: r for rows in blocks.values() for rs in rows.values() for r in rs}
     for r in benches:
@@ -214,8 +215,15 @@ def table3(runs: list[Job], blocks: Blocks, paper: dict, digits: int) -> list[Ta
         if b["main_runner"] != "model[eager]" and eager.get("1"):
             cell += f"; eager {eager['1']:.2f}"
         hw = f"{b.get('cpu') or 'CPU'}, {b.get('threads')} threads, torch {b.get('torch')}"
+        peak = b.get("peak_fraction") or {}
+        work = DASH
+        if b["main_runner"] in peak:
+            work = f"{100 * peak[b['main_runner']]:.1f} % at batch {b.get('largest_batch')}"
+            if b["main_runner"] != "model[eager]" and "model[eager]" in peak:
+                work += f"; eager {100 * peak['model[eager]']:.1f} %"
         t.add([f"mfp (ours, `{r['run_name']}`, {b.get('backend')})", "map-free", cell, fde, hw,
-               f"`task=bench`, {b.get('mean_agents')} agents/scene"])
+               f"`task=bench`, {b.get('mean_agents')} agents/scene",
+               str(b["ops"]) if b.get("ops") is not None else DASH, work])
     t.notes.append("The paper does not state the hardware of its timings; ours are medians of "
                    f"{_protocol(benches)} (mfp/bench) on the CPU named. "
                    "Different hardware: compare orders of magnitude, not the values.")

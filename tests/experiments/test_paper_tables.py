@@ -117,6 +117,21 @@ def test_table3_states_each_timing_protocol(paper, tmp_path):
             "alternating rounds after 2 warm-up ones (mfp/bench)") in t3
 
 
+def test_table3_states_operators_and_fraction_of_peak(paper, tmp_path):
+    d = bench_job(tmp_path, "bench", None, {"1": 2.5, "64": 60.0}, backend="aoti")
+    report = d / "bench.json"
+    b = json.loads(report.read_text())
+    b["batches"]["1"]["operator_calls"] = {"model[eager]": {"top_level": 397, "nested": 1600}}
+    b["batches"]["1"]["timings"]["model[aoti]"]["fraction_of_fp32_peak"] = 0.01
+    b["batches"]["64"]["timings"]["model[aoti]"]["fraction_of_fp32_peak"] = 0.25
+    b["batches"]["64"]["timings"]["model[eager]"] = {"median_ms": 70.0, "fraction_of_fp32_peak": 0.2}
+    report.write_text(json.dumps(b))
+    ours = row_of(build_tables(collect_runs(tmp_path), paper)["table3"], "mfp (ours")
+    assert ours[6:] == ["397", "25.0 % at batch 64; eager 20.0 %"]
+    paper_row = row_of(build_tables(collect_runs(tmp_path), paper)["table3"], "CRAT-Pred")
+    assert paper_row[6:] == ["—", "—"]
+
+
 def test_table3_beside_a_compiled_backend_shows_eager_too(paper, tmp_path):
     d = bench_job(tmp_path, "bench", None, {"1": 2.5}, backend="compile")
     report = d / "bench.json"

@@ -4,11 +4,9 @@ Each call is timed with `time.perf_counter` under `torch.inference_mode()`. Seve
 share one loop of `rounds` rounds: in each round every runner, in an order rotated by the
 round, makes `REWARM` untimed calls and then its share of the timed calls in a row. Load on a
 shared machine therefore hits every model alike and their ratios stay side by side, while each
-timed call follows a call of the same model, as it does in deployment. Alternating single calls
-instead (`rounds=iters`) makes each call pay for the previous model's footprint: on the 2-core
-AMD EPYC we measure on, eager batch-1 latency read about 2x its alone value beside an
-AOTInductor runner timed that way. Reported: median, p90 and min latency, and
-scenes/s = batch size / median.
+timed call follows a call of the same model, as it does in deployment (caches and the thread
+pool hold that model's state). `rounds=iters` alternates single calls instead. Reported:
+median, p90 and min latency, and scenes/s = batch size / median.
 """
 
 from __future__ import annotations

@@ -119,7 +119,7 @@ for f in sorted(glob.glob(sys.argv[1] + "/av1_real/train/**/metrics.json", recur
                   '+bench.variants={dense: {temporal_attention: dense, spatial_attention: dense}, sparse: {temporal_attention: sparse, spatial_attention: sparse}, weighted: {temporal_attention: weighted, spatial_attention: weighted}}')
         fi
         first=0
-        $PY -m mfp.run task=bench data=av1_real data.root="$AV1" ckpt_path="$ckpt" \
+        $PY -m mfp.run task=bench data=av1_real data.root="$AV1" ckpt_path="$ckpt" run_name=av1_real \
           bench.backend="$backend" 'bench.batch_sizes=[1,32,64]' "${extras[@]}" \
           paths.log_dir="$LOGS/bench" || true
       done

@@ -18,7 +18,8 @@ Failures: a user's mistake (a config value `mfp.config.validate` refuses, an ove
 cannot compose, an `InputError` in a data file, a missing file, a checkpoint that does not fit)
 prints one message naming the key or file and the fix, without a traceback, and exits with
 status 2; any other error keeps its traceback (exit status 1), and `HYDRA_FULL_ERROR=1` shows
-the full traceback of both. A multirun job that fails logs its traceback to its `<task>.log`
+the full traceback of both. A run whose directory another live run holds (two runs of one
+run_name started in the same second; mfp.rundir) stops the same way before it writes anything. A multirun job that fails logs its traceback to its `<task>.log`
 and returns NaN instead, so the sweep's other jobs still run (Hydra's sweepers stop a sweep at
 a job that raises) and experiments/tables.py marks the row.
 """
@@ -48,6 +49,7 @@ from mfp.data.sources._inputs import InputError  # noqa: E402
 from mfp.distributed import arm_launched_rank, is_global_zero  # noqa: E402
 from mfp.lit import ModelDivergedError  # noqa: E402
 from mfp.record import RunRecord  # noqa: E402
+from mfp.rundir import RunDirectoryInUse, claim, release  # noqa: E402
 from mfp.runtime import tune_malloc  # noqa: E402
 from mfp.tasks import TASKS  # noqa: E402
 
@@ -55,7 +57,7 @@ log = logging.getLogger("mfp.run")
 
 # A user's mistake, told as one message (exit status 2) rather than a traceback
 USER_ERRORS = (ConfigError, InputError, CheckpointMismatchError, FileNotFoundError,
-               MissingMandatoryValue)
+               MissingMandatoryValue, RunDirectoryInUse)
 USAGE_EXIT = 2
 _task_started = False  # False while Hydra composes: an error then is the command line's
 
@@ -74,6 +76,8 @@ def run(cfg: DictConfig) -> float | None:
     arm_launched_rank()  # a DDP rank this run's launcher started dies with it
     out = output_dir(cfg)
     out.mkdir(parents=True, exist_ok=True)
+    # before anything is written: a concurrent run of the same directory stops here
+    lock = claim(out) if is_global_zero() else None
     task = str(cfg.task)
     record = RunRecord(task=task, run_name=str(cfg.run_name), tags=list(cfg.tags),
                        seed=cfg.seed if isinstance(cfg.seed, int) else None)
@@ -90,9 +94,13 @@ def run(cfg: DictConfig) -> float | None:
         record.error = f"{type(err).__name__}: {err}"
         raise
     finally:
-        record.wall_time_s = time.perf_counter() - started
-        if is_global_zero():  # one writer per run, whatever the number of processes
-            record.write(out / "metrics.json")
+        try:
+            record.wall_time_s = time.perf_counter() - started
+            if is_global_zero():  # one writer per run, whatever the number of processes
+                record.write(out / "metrics.json")
+        finally:
+            if lock is not None:
+                release(lock)
     metric = cfg.get("optimized_metric")
     return record.metric(str(metric)) if metric else None
 

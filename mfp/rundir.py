@@ -1,0 +1,92 @@
+"""One run at a time per run directory.
+
+Hydra names a run directory by the second it started and the run name
+(`<time>_<run_name>`), so two runs of one experiment started within the same second get the
+same directory. They would then write one CSV log, one set of checkpoints and one metrics.json,
+and corrupt each other (Lightning's CSV logger fails on the other run's columns; checkpoints
+and metrics are silently overwritten). Sequential reuse is a feature: resuming with
+`hydra.run.dir=<run> ckpt_path=last`.
+
+`claim(out)` therefore takes a lock file in the directory for the duration of the run: the
+process id and host of the run that holds it. A second run that finds the lock held by a live
+process stops at once with `RunDirectoryInUse` (before it writes anything), naming the
+directory, the holder and the fix. A lock left by a run that died without releasing it (its
+process no longer exists on this host) is taken over. Only the process that writes the run's
+results (global rank 0) claims: the other DDP ranks of the same run share the directory.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+import time
+from pathlib import Path
+
+LOCK_NAME = ".mfp-run.lock"
+
+
+class RunDirectoryInUse(RuntimeError):
+    """Another live run holds this run directory."""
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # exists, owned by another user
+        return True
+    return True
+
+
+def _holder(lock: Path) -> dict | None:
+    """The lock's {pid, host}, or None if it is unreadable (being written, or damaged)."""
+    try:
+        info = json.loads(lock.read_text())
+        return info if isinstance(info, dict) and isinstance(info.get("pid"), int) else None
+    except (OSError, ValueError):
+        return None
+
+
+def _write_new(lock: Path, info: dict) -> bool:
+    """Create the lock with `info` if it does not exist; False if it does."""
+    try:
+        fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+    except FileExistsError:
+        return False
+    with os.fdopen(fd, "w") as f:
+        f.write(json.dumps(info))
+    return True
+
+
+def claim(out: Path) -> Path:
+    """Take `out`'s lock for this process (see the module docstring); returns the lock path."""
+    lock = Path(out) / LOCK_NAME
+    me = {"pid": os.getpid(), "host": socket.gethostname()}
+    for _ in range(3):  # a stale lock is replaced at most a couple of times under a race
+        if _write_new(lock, me):
+            return lock
+        holder = _holder(lock)
+        if holder == me:
+            return lock
+        if holder is not None and (holder.get("host") != me["host"] or _alive(holder["pid"])):
+            where = (f"process {holder['pid']} on {holder.get('host')}"
+                     if holder.get("host") != me["host"] else f"process {holder['pid']}")
+            raise RunDirectoryInUse(
+                f"run directory {out} is in use by another run ({where}, lock file {lock}). "
+                "Two runs started in the same second with the same run_name get the same "
+                "directory: start them a second apart, give each its own run_name, or set "
+                "hydra.run.dir per run. If that run is no longer running, delete the lock file.")
+        if holder is None:  # being written by a racing process: read it again shortly
+            time.sleep(0.05)
+        else:  # its run died without releasing it
+            lock.unlink(missing_ok=True)
+    raise RunDirectoryInUse(f"could not take the lock {lock} of run directory {out}: another "
+                            "process keeps replacing it; run one process per directory")
+
+
+def release(lock: Path) -> None:
+    """Remove the lock if this process still holds it."""
+    if _holder(lock) == {"pid": os.getpid(), "host": socket.gethostname()}:
+        lock.unlink(missing_ok=True)

@@ -8,10 +8,11 @@ and metrics are silently overwritten). Sequential reuse is a feature: resuming w
 `hydra.run.dir=<run> ckpt_path=last`.
 
 `claim(out)` therefore takes a lock file in the directory for the duration of the run: the
-process id and host of the run that holds it. A second run that finds the lock held by a live
+process id, host and start time of the run that holds it. A second run that finds the lock held by a live
 process stops at once with `RunDirectoryInUse` (before it writes anything), naming the
 directory, the holder and the fix. A lock left by a run that died without releasing it (its
-process no longer exists on this host) is taken over. Only the process that writes the run's
+process no longer exists on this host, is a zombie, or its pid now belongs to a later process)
+is taken over. Only the process that writes the run's
 results (global rank 0) claims: the other DDP ranks of the same run share the directory.
 """
 
@@ -30,18 +31,38 @@ class RunDirectoryInUse(RuntimeError):
     """Another live run holds this run directory."""
 
 
-def _alive(pid: int) -> bool:
+def _start_ticks(pid: int) -> int | None:
+    """The process's start time (clock ticks since boot, /proc/<pid>/stat), or None where /proc
+    cannot tell (no such process, a zombie, or not Linux)."""
+    try:
+        rest = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except (OSError, IndexError):
+        return None
+    return None if rest[0] == "Z" else int(rest[19])
+
+
+def _alive(holder: dict) -> bool:
+    """Whether the lock's process still runs: its pid exists and, where /proc tells, it is the
+    same process (not a zombie, not a later process that reused the pid)."""
+    pid = holder["pid"]
     try:
         os.kill(pid, 0)
     except ProcessLookupError:
         return False
     except PermissionError:  # exists, owned by another user
-        return True
+        pass
+    if Path("/proc/self/stat").exists():
+        ticks = _start_ticks(pid)
+        return ticks is not None and holder.get("started") in (None, ticks)
     return True
 
 
+def _me() -> dict:
+    return {"pid": os.getpid(), "host": socket.gethostname(), "started": _start_ticks(os.getpid())}
+
+
 def _holder(lock: Path) -> dict | None:
-    """The lock's {pid, host}, or None if it is unreadable (being written, or damaged)."""
+    """The lock's {pid, host, started}, or None if it is unreadable (being written, or damaged)."""
     try:
         info = json.loads(lock.read_text())
         return info if isinstance(info, dict) and isinstance(info.get("pid"), int) else None
@@ -63,14 +84,14 @@ def _write_new(lock: Path, info: dict) -> bool:
 def claim(out: Path) -> Path:
     """Take `out`'s lock for this process (see the module docstring); returns the lock path."""
     lock = Path(out) / LOCK_NAME
-    me = {"pid": os.getpid(), "host": socket.gethostname()}
+    me = _me()
     for _ in range(3):  # a stale lock is replaced at most a couple of times under a race
         if _write_new(lock, me):
             return lock
         holder = _holder(lock)
         if holder == me:
             return lock
-        if holder is not None and (holder.get("host") != me["host"] or _alive(holder["pid"])):
+        if holder is not None and (holder.get("host") != me["host"] or _alive(holder)):
             where = (f"process {holder['pid']} on {holder.get('host')}"
                      if holder.get("host") != me["host"] else f"process {holder['pid']}")
             raise RunDirectoryInUse(
@@ -88,5 +109,5 @@ def claim(out: Path) -> Path:
 
 def release(lock: Path) -> None:
     """Remove the lock if this process still holds it."""
-    if _holder(lock) == {"pid": os.getpid(), "host": socket.gethostname()}:
+    if _holder(lock) == _me():
         lock.unlink(missing_ok=True)

@@ -7,6 +7,8 @@ import os
 import socket
 import subprocess
 import sys
+import time
+from pathlib import Path
 
 import pytest
 from sample_run import mfp_run
@@ -56,6 +58,20 @@ def test_a_dead_holders_lock_is_taken_over(tmp_path, live_pid):
     _hold(tmp_path, live_pid)
     release(tmp_path / LOCK_NAME)  # not ours: left alone
     assert json.loads((tmp_path / LOCK_NAME).read_text())["pid"] == live_pid
+
+
+def test_a_reused_pid_or_a_zombie_does_not_hold_the_lock(tmp_path, live_pid):
+    (tmp_path / LOCK_NAME).write_text(json.dumps(
+        {"pid": live_pid, "host": socket.gethostname(), "started": 1}))  # not that process's start
+    release(claim(tmp_path))
+    zombie = subprocess.Popen([sys.executable, "-c", "pass"])
+    deadline = time.monotonic() + 30
+    while Path(f"/proc/{zombie.pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z":
+        assert time.monotonic() < deadline
+        time.sleep(0.05)  # exited, not yet reaped
+    _hold(tmp_path, zombie.pid)
+    release(claim(tmp_path))
+    zombie.wait()
 
 
 def test_mfp_run_into_a_directory_a_live_run_holds_stops_before_writing(tmp_path, live_pid):

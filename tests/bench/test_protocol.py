@@ -42,8 +42,9 @@ def test_bench_writes_well_formed_json(small_net, bench_cfg, scenes, tmp_path) -
         for stats in entry["timings"].values():
             assert stats["iters"] == 3
             assert 0 < stats["min_ms"] <= stats["median_ms"] <= stats["p90_ms"]
-            assert stats["scenes_per_s"] == pytest.approx(int(bs) * 1e3 / stats["median_ms"],
-                                                          rel=1e-2)
+            # scenes/s comes from the unrounded median; median_ms is rounded to 1 us
+            assert stats["scenes_per_s"] == pytest.approx(
+                int(bs) * 1e3 / stats["median_ms"], rel=1e-2 + 5e-4 / stats["median_ms"])
         assert entry["forward_gflops"]["model"] > 0 and entry["forward_gflops"]["cv"] == 0
         assert entry["ratio_to_model_eager"]["model[eager]"] == 1.0
         ops = entry["operator_calls"]

@@ -7,11 +7,10 @@ Positional arguments are Hydra overrides of `python -m mfp.run task=bench` (netw
 scenes are built from them by mfp.tasks.bench, as task=bench builds them; bench.* options such
 as threads, agents and the compile_* inductor options apply). `task=bench` times one backend
 beside eager; this times all three on the same batches: per batch size, `--rounds` rounds of
-the bench's timing loop (`mfp.bench.timing.time_runners`: warm-up, then timed forwards in
-runs of consecutive calls, alternating between the runners), so machine load hits every
-backend alike. Reported per batch
-size and backend: the median over rounds of each round's median, and of the per-round ratios
-to eager; compile times (the AOTI package once, torch.compile per batch size) apart; the load
+the bench's timing loop (`mfp.bench.timing.time_runners`: warm-up, then timed forwards in runs
+of consecutive calls, alternating between the runners), so machine load hits every backend
+alike. Reported per batch size and backend: the median over rounds of each round's median, and
+of the per-round ratios to eager; compile times (the AOTI package once, torch.compile per batch size) apart; the load
 average before and after.
 """
 

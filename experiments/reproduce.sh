@@ -27,6 +27,17 @@ FOLDS="eth,hotel,univ,zara1,zara2"
 AV1=${MFP_AV1_REAL:-../shared/data/argoverse1_dev/argoverse1_dev.tar.xz}
 ETH=${MFP_ETHUCY:-../shared/data/eth_ucy_sgan_splits}
 
+# one multirun of the overlays in $1 (comma-separated), each on the quick av1_real recipe, seeds
+# SEEDS, two jobs at a time with one thread each (Hydra's joblib launcher), into av1_tables/;
+# EPOCHS_AV1 overrides the quick recipe's epochs
+quick_av1_sweep() {
+  local sweep
+  sweep=$(for r in ${1//,/ }; do printf '[av1_real_quick,%s],' "$r"; done)
+  OMP_NUM_THREADS=1 $PY -m mfp.run -m "+experiment=${sweep%,}" \
+    data=av1_real data.root="$AV1" seed="$SEEDS" ${EPOCHS_AV1:+trainer.max_epochs=$EPOCHS_AV1} \
+    hydra/launcher=joblib hydra.launcher.n_jobs=2 paths.log_dir="$LOGS/av1_tables" || true
+}
+
 case "${1:-}" in
   synthetic)
     # seed-major order: every row has one seed before any row has two
@@ -46,20 +57,13 @@ case "${1:-}" in
     ;;
   av1_tables)
     # every Table 4 and Table 5 row (and the cv_anchor row) with the recipe's data and options at
-    # the quick budget (+experiment=av1_real_quick), 3 seeds, two jobs at a time with one thread
-    # each (Hydra's joblib launcher); EPOCHS_AV1 overrides the quick recipe's epochs
-    sweep=$(for r in ${ROWS//,/ } ablation_cv_anchor; do printf '[av1_real_quick,%s],' "$r"; done)
-    OMP_NUM_THREADS=1 $PY -m mfp.run -m "+experiment=${sweep%,}" \
-      data=av1_real data.root="$AV1" seed="$SEEDS" ${EPOCHS_AV1:+trainer.max_epochs=$EPOCHS_AV1} \
-      hydra/launcher=joblib hydra.launcher.n_jobs=2 paths.log_dir="$LOGS/av1_tables" || true
+    # the quick budget (+experiment=av1_real_quick)
+    quick_av1_sweep "$ROWS,ablation_cv_anchor"
     ;;
   av1_options)
-    # each training option of the recipe (conf/experiment/option_*.yaml) on top of the quick
-    # budget, 3 seeds, the same launcher; the baseline is av1_tables' full-model row (`mfp`)
-    sweep=$(for r in ${OPTIONS//,/ }; do printf '[av1_real_quick,%s],' "$r"; done)
-    OMP_NUM_THREADS=1 $PY -m mfp.run -m "+experiment=${sweep%,}" \
-      data=av1_real data.root="$AV1" seed="$SEEDS" ${EPOCHS_AV1:+trainer.max_epochs=$EPOCHS_AV1} \
-      hydra/launcher=joblib hydra.launcher.n_jobs=2 paths.log_dir="$LOGS/av1_tables" || true
+    # each training option of the recipe (conf/experiment/option_*.yaml) at the same budget; the
+    # baseline is av1_tables' full-model row (`mfp`)
+    quick_av1_sweep "$OPTIONS"
     ;;
   av1_long)
     # how far the full model gets with more budget than the 20-CPU-minute comparison

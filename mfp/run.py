@@ -19,9 +19,10 @@ cannot compose, an `InputError` in a data file, a missing file, a checkpoint tha
 prints one message naming the key or file and the fix, without a traceback, and exits with
 status 2; any other error keeps its traceback (exit status 1), and `HYDRA_FULL_ERROR=1` shows
 the full traceback of both. A run whose directory another live run holds (two runs of one
-run_name started in the same second; mfp.rundir) stops the same way before it writes anything. A multirun job that fails logs its traceback to its `<task>.log`
-and returns NaN instead, so the sweep's other jobs still run (Hydra's sweepers stop a sweep at
-a job that raises) and experiments/tables.py marks the row.
+run_name started in the same second; mfp.rundir) stops the same way before it writes anything.
+A multirun job that fails logs its traceback to its `<task>.log` and returns NaN instead, so the
+sweep's other jobs still run (Hydra's sweepers stop a sweep at a job that raises) and
+experiments/tables.py marks the row.
 """
 
 from __future__ import annotations
@@ -30,6 +31,7 @@ import logging
 import os
 import sys
 import time
+from contextlib import nullcontext
 from pathlib import Path
 
 os.environ.setdefault("WANDB_MODE", "offline")  # no network at run time unless asked for
@@ -49,7 +51,7 @@ from mfp.data.sources._inputs import InputError  # noqa: E402
 from mfp.distributed import arm_launched_rank, is_global_zero  # noqa: E402
 from mfp.lit import ModelDivergedError  # noqa: E402
 from mfp.record import RunRecord  # noqa: E402
-from mfp.rundir import RunDirectoryInUse, claim, release  # noqa: E402
+from mfp.rundir import RunDirectoryInUse, holding  # noqa: E402
 from mfp.runtime import tune_malloc  # noqa: E402
 from mfp.tasks import TASKS  # noqa: E402
 
@@ -76,8 +78,17 @@ def run(cfg: DictConfig) -> float | None:
     arm_launched_rank()  # a DDP rank this run's launcher started dies with it
     out = output_dir(cfg)
     out.mkdir(parents=True, exist_ok=True)
+    writer = is_global_zero()  # one writer per run, whatever the number of processes
     # before anything is written: a concurrent run of the same directory stops here
-    lock = claim(out) if is_global_zero() else None
+    with holding(out) if writer else nullcontext():
+        record = _run_task(cfg, out, started, writer)
+    metric = cfg.get("optimized_metric")
+    return record.metric(str(metric)) if metric else None
+
+
+def _run_task(cfg: DictConfig, out: Path, started: float, writer: bool) -> RunRecord:
+    """The task and its run record, written as metrics.json by the `writer` process also when
+    the task raises."""
     task = str(cfg.task)
     record = RunRecord(task=task, run_name=str(cfg.run_name), tags=list(cfg.tags),
                        seed=cfg.seed if isinstance(cfg.seed, int) else None)
@@ -94,15 +105,10 @@ def run(cfg: DictConfig) -> float | None:
         record.error = f"{type(err).__name__}: {err}"
         raise
     finally:
-        try:
-            record.wall_time_s = time.perf_counter() - started
-            if is_global_zero():  # one writer per run, whatever the number of processes
-                record.write(out / "metrics.json")
-        finally:
-            if lock is not None:
-                release(lock)
-    metric = cfg.get("optimized_metric")
-    return record.metric(str(metric)) if metric else None
+        record.wall_time_s = time.perf_counter() - started
+        if writer:
+            record.write(out / "metrics.json")
+    return record
 
 
 def _in_multirun() -> bool:

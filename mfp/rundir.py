@@ -7,13 +7,13 @@ and corrupt each other (Lightning's CSV logger fails on the other run's columns;
 and metrics are silently overwritten). Sequential reuse is a feature: resuming with
 `hydra.run.dir=<run> ckpt_path=last`.
 
-`claim(out)` therefore takes a lock file in the directory for the duration of the run: the
-process id, host and start time of the run that holds it. A second run that finds the lock held by a live
-process stops at once with `RunDirectoryInUse` (before it writes anything), naming the
-directory, the holder and the fix. A lock left by a run that died without releasing it (its
-process no longer exists on this host, is a zombie, or its pid now belongs to a later process)
-is taken over. Only the process that writes the run's
-results (global rank 0) claims: the other DDP ranks of the same run share the directory.
+`holding(out)` (`claim`, then `release`) therefore takes a lock file in the directory for the
+duration of the run: the process id, host and start time of the run that holds it. A second run
+that finds the lock held by a live process stops at once with `RunDirectoryInUse` (before it
+writes anything), naming the directory, the holder and the fix. A lock left by a run that died
+without releasing it (its process no longer exists on this host, is a zombie, or its pid now
+belongs to a later process) is taken over. Only the process that writes the run's results
+(global rank 0) claims: the other DDP ranks of the same run share the directory.
 """
 
 from __future__ import annotations
@@ -22,6 +22,8 @@ import json
 import os
 import socket
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 LOCK_NAME = ".mfp-run.lock"
@@ -111,3 +113,13 @@ def release(lock: Path) -> None:
     """Remove the lock if this process still holds it."""
     if _holder(lock) == _me():
         lock.unlink(missing_ok=True)
+
+
+@contextmanager
+def holding(out: Path) -> Iterator[Path]:
+    """`out`'s lock for the duration of the block: `claim`, then `release` however it ends."""
+    lock = claim(out)
+    try:
+        yield lock
+    finally:
+        release(lock)

@@ -15,7 +15,7 @@ from __future__ import annotations
 import json
 import os
 from pathlib import Path
-from typing import Any, NotRequired, TypedDict
+from typing import Any, TypedDict
 
 import yaml
 
@@ -51,7 +51,7 @@ class BenchSummary(TypedDict):
     rounds: int | None            # alternating rounds they ran in (bench.rounds; None: single calls)
     ops: int | None               # operators model[eager] dispatches per batch-1 forward
     peak_fraction: dict[str, float]  # {runner: fraction of the fp32 peak at the largest batch}
-    largest_batch: NotRequired[int]  # that batch size
+    largest_batch: int | None     # that batch size (None: no batch sizes)
     warmup: int | None            # untimed forwards before them (bench.warmup)
 
 
@@ -285,18 +285,18 @@ def _bench_summary(path: Path) -> BenchSummary | None:
         "iters": _get(b, "config", "iters"), "warmup": _get(b, "config", "warmup"),
         "rounds": _get(b, "config", "rounds"),
         "ops": _get(b, "batches", "1", "operator_calls", "model[eager]", "top_level"),
-        "peak_fraction": {}}
+        "peak_fraction": {}, "largest_batch": None}
     batches = b.get("batches") or {}
     for bs, entry in batches.items():
         for runner, stats in (entry.get("timings") or {}).items():
             if runner in (main, "model[eager]"):
                 out["latency_ms"].setdefault(runner, {})[str(bs)] = stats.get("median_ms")
-    sizes = [bs for bs in batches if str(bs).isdigit()]
+    sizes = [int(bs) for bs in batches if str(bs).isdigit()]
     if sizes:
-        largest = batches[max(sizes, key=int)].get("timings") or {}
+        out["largest_batch"] = max(sizes)
+        largest = batches[str(out["largest_batch"])].get("timings") or {}
         out["peak_fraction"] = {runner: stats["fraction_of_fp32_peak"]
                                 for runner, stats in largest.items()
                                 if runner in (main, "model[eager]")
                                 and isinstance(stats.get("fraction_of_fp32_peak"), (int, float))}
-        out["largest_batch"] = int(max(sizes, key=int))
     return out

@@ -43,6 +43,7 @@ def time_runners(runners: Mapping[str, Runner], batch: SceneBatch, warmup: int,
     alternating rounds (module docstring); `rounds` is clamped to 1..iters."""
     names = list(runners)
     rounds = max(1, min(int(rounds), int(iters)))
+    rewarm = REWARM if len(names) > 1 else 0  # a runner alone keeps its state between rounds
     times: dict[str, list[float]] = {n: [] for n in names}
     with torch.inference_mode():
         for _ in range(warmup):
@@ -53,7 +54,7 @@ def time_runners(runners: Mapping[str, Runner], batch: SceneBatch, warmup: int,
             for j in range(len(names)):
                 n = names[(r + j) % len(names)]
                 run = runners[n]
-                for _ in range(REWARM if len(names) > 1 else 0):
+                for _ in range(rewarm):
                     run(batch)
                 for _ in range(share):
                     t0 = time.perf_counter()

@@ -123,7 +123,7 @@ class TargetExpansion:
             ok &= torch.isin(batch.agent_type, self.type_ids)
         if self.min_travel is not None:
             travel = torch.linalg.vector_norm(batch.fut[:, :, -1] - batch.hist[:, :, -1, :2], dim=-1)
-            ok &= batch.fut_mask[:, :, -1] & (travel >= self.min_travel)
+            ok &= travel >= self.min_travel  # the last future step is valid: required above
         ok[:, 0] = False
         return ok
 

@@ -52,25 +52,18 @@ def set_fused(enabled: bool) -> bool:
     return previous
 
 
-def _big_enough(x: Tensor, out_features: int) -> bool:
-    """The size test: it is the one that fails for small inputs, so it runs first. A symbolic
-    size (torch.export, dynamic compile) must not become a guard: plain path."""
+def fused_active(x: Tensor, out_features: int) -> bool:
+    """Whether `affine` takes the oneDNN path for input `x` and `out_features` outputs: eager
+    CPU fp32 inference with oneDNN available, on a call of at least `FUSED_MIN_WORK`."""
+    # the size test first: it is the one that fails for small inputs, and each test costs time;
+    # a symbolic size (torch.export, dynamic compile) must not become a guard: plain path
     numel = x.numel()
-    return type(numel) is int and numel * out_features >= FUSED_MIN_WORK
-
-
-def _fused_context(x: Tensor) -> bool:
-    """Everything but the size: eager CPU fp32 inference with oneDNN available."""
-    return (x.dim() >= 2 and _enabled and _ONEDNN and torch.backends.mkldnn.enabled
+    return (type(numel) is int and numel * out_features >= FUSED_MIN_WORK and x.dim() >= 2
+            and _enabled and _ONEDNN and torch.backends.mkldnn.enabled
             and not torch.is_grad_enabled() and x.device.type == "cpu"
             and x.dtype == torch.float32 and not torch.is_autocast_enabled("cpu")
             and not torch.jit.is_tracing() and not torch.jit.is_scripting()
             and not torch.compiler.is_compiling() and not torch.compiler.is_exporting())
-
-
-def fused_active(x: Tensor, out_features: int) -> bool:
-    """Whether `affine` takes the oneDNN path for input `x` and `out_features` outputs."""
-    return _big_enough(x, out_features) and _fused_context(x)
 
 
 _PLAIN = (nn.Linear, nn.LayerNorm)
@@ -97,8 +90,7 @@ def linear(x: Tensor, layer: nn.Linear, activation: str = "none") -> Tensor:
 
 def affine(x: Tensor, weight: Tensor, bias: Tensor | None, activation: str = "none") -> Tensor:
     """activation(x W^T + b): x [..., in], weight [out, in], bias [out] or None -> [..., out]."""
-    if (_big_enough(x, weight.shape[0]) and _fused_context(x)
-            and weight.dtype == torch.float32):
+    if fused_active(x, weight.shape[0]) and weight.dtype == torch.float32:
         attr, algorithm = _POST_OPS[activation]
         return _primitive(x, weight, bias, attr, [], algorithm)
     y = F.linear(x, weight, bias)

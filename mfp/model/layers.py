@@ -89,7 +89,7 @@ class AttentionBlock(nn.Module):
             assert self.norm_kv is not None, "built without cross=True"
             kv = layer_norm(context, self.norm_kv)
         up, _, ffn_drop, down = self.ffn  # the Sequential keeps the checkpoint names ffn.0 / ffn.3
-        # eval mode (or p = 0): no dropout calls, identities that still cost a dispatch
+        # eval mode (or p = 0) makes no dropout calls: identities that still cost a dispatch
         dropping = self.training and (self.drop.p > 0 or ffn_drop.p > 0)
         out = self.attn(q, kv, mask)
         x = x + (self.drop(out) if dropping else out)

@@ -93,6 +93,7 @@ class MFPNetSchema:
     cv_anchor: bool = MISSING
     cv_window: int = MISSING
     input_scale: list[float] | None = None  # divisors of the history features (null: none)
+    chunk_rows: int | None = None  # agent encoders in chunks of at most B x A rows (null: one pass)
 
 
 @dataclass
@@ -214,6 +215,7 @@ RANGES: dict[str, Range] = {
     "model.net.in_features": _count(2, why="x, y (then vx, vy) per step"),
     "model.net.num_agent_types": _count(),
     "model.net.cv_window": _count(),
+    "model.net.chunk_rows": _count(nullable=True),
     "model.net.window": _count(),
     "model.net.spread": Range(low=0.0, high=1.0, integer=False, high_open=True),
     "model.loss.alpha": Range(low=0.0, integer=False),

@@ -27,6 +27,17 @@ Open choices resolved (beyond those in each part's docstring):
   per-feature scales before the embedding MLP, so that layer sees inputs of order one whatever
   the data set's units: a reparameterisation of its first layer, which changes how fast the
   optimiser moves it. The constant-velocity anchor reads the raw velocities.
+- `chunk_rows` (off by default; memory, not modelling): a batch with more than that many agent
+  rows (B x A, padding included) runs the per-agent encoders (embedding, filter, temporal
+  branches) in chunks of at most that many rows, and in training each chunk is checkpointed:
+  it keeps only its input and is recomputed in backward on its own. Only one chunk's
+  activations (or, in evaluation, its temporaries) are then alive at a time, so the largest
+  batches of a size-bucketed epoch (a few with ~60 agents per scene beside a median of ~15, at
+  an evaluation batch of 128) do not set the process's peak memory. The encoders treat every
+  agent independently, so without dropout the values and gradients are those of one pass
+  (with it, each chunk draws its own masks, which its recompute replays); a chunked training
+  batch costs about one more encoder forward, a chunked evaluation batch nothing measurable.
+  Compiled, exported and traced graphs never chunk.
 - Agent classes enter as a learnable type embedding added to each agent node before social
   attention (the paper speaks of "heterogeneous agents" but gives no mechanism), and the
   target gets a learnable flag embedding so the social layers can tell it apart from
@@ -44,6 +55,7 @@ from collections.abc import Sequence
 
 import torch
 from torch import Tensor, nn
+from torch.utils.checkpoint import checkpoint
 
 from mfp.data.batch import SceneBatch
 from mfp.model.attention import ATTENTION_MODES, build_attention_mask
@@ -86,6 +98,7 @@ class MFPNet(nn.Module):
         cv_anchor: bool = True,
         cv_window: int = 5,
         input_scale: Sequence[float] | None = None,
+        chunk_rows: int | None = None,
         dt: float = 0.1,
     ) -> None:
         super().__init__()
@@ -98,6 +111,10 @@ class MFPNet(nn.Module):
         else:
             self.input_scale = None
         self.cv_anchor, self.cv_window = bool(cv_anchor), int(cv_window)
+        if chunk_rows is not None and int(chunk_rows) < 1:
+            raise ValueError(f"chunk_rows must be a positive agent-row count or None, "
+                             f"got {chunk_rows!r}")
+        self.chunk_rows = None if chunk_rows is None else int(chunk_rows)
         self.register_buffer("horizon", dt * torch.arange(1, t_f + 1, dtype=torch.float32),
                              persistent=False)
         if filter not in FILTERS:
@@ -125,6 +142,11 @@ class MFPNet(nn.Module):
                                       **shared)
         self.head = MultimodalHead(hidden, t_f)
 
+    def encode_agents(self, feats: Tensor, steps_valid: Tensor) -> Tensor:
+        """Every agent's history on its own: feats [B*A, T_h, F], steps_valid [B*A, T_h] ->
+        temporal nodes [B*A, D] (embedding, frequency filter, temporal encoder)."""
+        return self.temporal(self.filter(self.embed(feats, steps_valid)), steps_valid)
+
     def forward(self, batch: SceneBatch) -> dict[str, Tensor]:
         hist, hist_mask, agent_mask = batch.hist, batch.hist_mask, batch.agent_mask
         b, a, t_h, f = hist.shape
@@ -136,8 +158,21 @@ class MFPNet(nn.Module):
                 "build the network with mfp.build.build_net from the data's config.")
         steps_valid = hist_mask.reshape(b * a, t_h)
         feats = hist if self.input_scale is None else hist / self.input_scale
-        e = self.filter(self.embed(feats.reshape(b * a, t_h, f), steps_valid))
-        nodes = self.temporal(e, steps_valid).view(b, a, -1)
+        feats = feats.reshape(b * a, t_h, f)
+        if (self.chunk_rows is None or b * a <= self.chunk_rows or torch.compiler.is_compiling()
+                or torch.jit.is_tracing()):
+            nodes = self.encode_agents(feats, steps_valid)
+        else:
+            # chunks of at most chunk_rows agents (independent here), one alive at a time;
+            # training recomputes each in backward instead of keeping its activations
+            chunks = -(-b * a // self.chunk_rows)
+            parts = zip(feats.chunk(chunks), steps_valid.chunk(chunks), strict=True)
+            if torch.is_grad_enabled():
+                nodes = torch.cat([checkpoint(self.encode_agents, x, v, use_reentrant=False)
+                                   for x, v in parts])
+            else:
+                nodes = torch.cat([self.encode_agents(x, v) for x, v in parts])
+        nodes = nodes.view(b, a, -1)
         nodes = nodes + self.type_embed(batch.agent_type)
         nodes.select(1, 0).add_(self.target_embed)  # the target flag (agent 0 only)
         # one padding mask for both spatial stacks (same keys, same heads)

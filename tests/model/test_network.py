@@ -203,3 +203,66 @@ def test_input_scale_reparameterises_the_embedding_first_layer(scene) -> None:
 def test_input_scale_needs_one_positive_divisor_per_feature(bad) -> None:
     with pytest.raises(ValueError, match="input_scale must hold 4 positive divisors"):
         _net(input_scale=bad)
+
+
+def _values_and_grads(net: MFPNet, batch) -> tuple[dict, dict]:
+    net.zero_grad()
+    out = net(batch)
+    (out["traj"].square().mean() + out["vel"].abs().mean() + out["logits"].logsumexp(-1).mean()
+     ).backward()
+    grads = {n: p.grad.clone() for n, p in net.named_parameters() if p.grad is not None}
+    return {k: v.detach() for k, v in out.items()}, grads
+
+
+def _saved_for_backward(net: MFPNet, batch) -> int:
+    """Elements autograd keeps for the backward pass of one forward."""
+    count = 0
+
+    def pack(t):
+        nonlocal count
+        count += t.numel()
+        return t
+
+    with torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t):
+        net(batch)
+    return count
+
+
+def test_checkpointed_agent_encoders_give_the_same_values_and_gradients(scene) -> None:
+    """Above `chunk_rows` agent rows the per-agent encoders run in checkpointed chunks in
+    training: the same function and the same gradients, with less kept for backward."""
+    batch = collate_scenes([scene(a, 20, 30, seed=a) for a in (3, 8, 5)])  # 3 x 8 = 24 rows
+    plain, chunked = _net().train(), _net(chunk_rows=5).train()  # dropout 0: no masks
+    out_p, grad_p = _values_and_grads(plain, batch)
+    out_c, grad_c = _values_and_grads(chunked, batch)
+    _close(out_c, out_p)
+    assert grad_c.keys() == grad_p.keys() and len(grad_p) > 20
+    for name in grad_p:
+        torch.testing.assert_close(grad_c[name], grad_p[name], atol=1e-5, rtol=1e-4)
+    # the chunks are recomputed in backward: autograd keeps little more than their inputs
+    assert _saved_for_backward(chunked, batch) < 0.5 * _saved_for_backward(plain, batch)
+
+
+def test_chunk_rows_leaves_batches_up_to_the_threshold_alone(scene) -> None:
+    batch = collate_scenes([scene(a, 20, 30, seed=a) for a in (3, 8)])  # 2 x 8 = 16 rows
+    plain = _saved_for_backward(_net().train(), batch)
+    assert _saved_for_backward(_net(chunk_rows=16).train(), batch) == plain
+    assert _saved_for_backward(_net(chunk_rows=15).train(), batch) < 0.5 * plain
+    with pytest.raises(ValueError, match="chunk_rows"):
+        _net(chunk_rows=0)
+
+
+def test_chunked_evaluation_gives_the_same_outputs(scene, monkeypatch) -> None:
+    """In evaluation the chunks run one after the other without checkpointing, each through
+    the same encoders, and the outputs are those of one pass."""
+    batch = collate_scenes([scene(a, 20, 30, seed=a) for a in (3, 8, 5)])  # 24 rows
+    chunked = _net(chunk_rows=7)
+    rows = []
+    original = chunked.encode_agents
+    monkeypatch.setattr(chunked, "encode_agents",
+                        lambda x, v: rows.append(x.shape[0]) or original(x, v))
+    with torch.no_grad():
+        got = chunked(batch)
+    assert rows == [6, 6, 6, 6]  # ceil(24 / 7) = 4 chunks of at most 7 rows
+    with torch.no_grad():
+        _close(got, _net()(batch))

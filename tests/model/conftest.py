@@ -9,6 +9,20 @@ import torch
 from mfp.data.batch import Scene
 
 
+def count_saved(fn) -> int:
+    """Elements autograd keeps for the backward pass of `fn()` (a forward with grad enabled)."""
+    total = 0
+
+    def pack(t):
+        nonlocal total
+        total += t.numel()
+        return t
+
+    with torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t):
+        fn()
+    return total
+
+
 def make_scene(
     num_agents: int,
     t_h: int,
@@ -48,3 +62,9 @@ def _seed() -> None:
 def scene():
     """The `make_scene` builder, as a fixture so tests need not import conftest."""
     return make_scene
+
+
+@pytest.fixture
+def saved_for_backward():
+    """`count_saved(fn)`: elements autograd keeps for the backward pass of `fn()`."""
+    return count_saved

@@ -214,21 +214,7 @@ def _values_and_grads(net: MFPNet, batch) -> tuple[dict, dict]:
     return {k: v.detach() for k, v in out.items()}, grads
 
 
-def _saved_for_backward(net: MFPNet, batch) -> int:
-    """Elements autograd keeps for the backward pass of one forward."""
-    count = 0
-
-    def pack(t):
-        nonlocal count
-        count += t.numel()
-        return t
-
-    with torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t):
-        net(batch)
-    return count
-
-
-def test_checkpointed_agent_encoders_give_the_same_values_and_gradients(scene) -> None:
+def test_checkpointed_agent_encoders_give_the_same_values_and_gradients(scene, saved_for_backward) -> None:
     """Above `chunk_rows` agent rows the per-agent encoders run in checkpointed chunks in
     training: the same function and the same gradients, with less kept for backward."""
     batch = collate_scenes([scene(a, 20, 30, seed=a) for a in (3, 8, 5)])  # 3 x 8 = 24 rows
@@ -240,14 +226,18 @@ def test_checkpointed_agent_encoders_give_the_same_values_and_gradients(scene) -
     for name in grad_p:
         torch.testing.assert_close(grad_c[name], grad_p[name], atol=1e-5, rtol=1e-4)
     # the chunks are recomputed in backward: autograd keeps little more than their inputs
-    assert _saved_for_backward(chunked, batch) < 0.5 * _saved_for_backward(plain, batch)
+    assert saved_for_backward(lambda: chunked(batch)) < 0.5 * saved_for_backward(lambda: plain(batch))
 
 
-def test_chunk_rows_leaves_batches_up_to_the_threshold_alone(scene) -> None:
+def test_chunk_rows_leaves_batches_up_to_the_threshold_alone(scene, saved_for_backward) -> None:
     batch = collate_scenes([scene(a, 20, 30, seed=a) for a in (3, 8)])  # 2 x 8 = 16 rows
-    plain = _saved_for_backward(_net().train(), batch)
-    assert _saved_for_backward(_net(chunk_rows=16).train(), batch) == plain
-    assert _saved_for_backward(_net(chunk_rows=15).train(), batch) < 0.5 * plain
+    def saved(**kw) -> int:
+        net = _net(**kw).train()
+        return saved_for_backward(lambda: net(batch))
+
+    plain = saved()
+    assert saved(chunk_rows=16) == plain
+    assert saved(chunk_rows=15) < 0.5 * plain
     with pytest.raises(ValueError, match="chunk_rows"):
         _net(chunk_rows=0)
 

@@ -54,21 +54,10 @@ def test_gate_has_the_composed_gradients() -> None:
     torch.testing.assert_close(pair_gate(u, v, weight, bias), _composed_gate(u, v, weight, bias))
 
 
-def test_recomputing_functions_save_less_for_backward() -> None:
+def test_recomputing_functions_save_less_for_backward(saved_for_backward) -> None:
     u, v = torch.randn(8, 21, 16, requires_grad=True), torch.randn(8, 21, 16, requires_grad=True)
     weight, bias = torch.randn(1, 16, requires_grad=True), torch.randn(1, requires_grad=True)
     scores = torch.randn(8, 4, 21, 21, requires_grad=True)
-
-    def saved(fn) -> int:
-        total = 0
-
-        def pack(t):
-            nonlocal total
-            total += t.numel()
-            return t
-        with torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t):
-            fn()
-        return total
 
     def composed():
         return _composed_mix(scores, _composed_gate(u, v, weight, bias).view(8, 1, 21, 21))
@@ -76,5 +65,5 @@ def test_recomputing_functions_save_less_for_backward() -> None:
     def fused():
         return mix_scores(scores, pair_gate(u, v, weight, bias).view(8, 1, 21, 21))
 
-    assert saved(fused) < saved(composed) / 3
+    assert saved_for_backward(fused) < saved_for_backward(composed) / 3
     torch.testing.assert_close(fused(), composed(), atol=1e-6, rtol=1e-5)

@@ -20,7 +20,8 @@ import argparse
 import torch
 
 from mfp.build import build_datamodule, compose_config
-from mfp.model.baselines import recent_velocity
+from mfp.metrics.functional import min_ade, min_fde
+from mfp.model.baselines import ConstantVelocity
 
 
 def kmeans(x: torch.Tensor, k: int, restarts: int = 5, iters: int = 100,
@@ -45,14 +46,14 @@ def kmeans(x: torch.Tensor, k: int, restarts: int = 5, iters: int = 100,
 
 
 def cv_offsets(loader, window: int, dt: float) -> tuple[torch.Tensor, torch.Tensor]:
-    """The targets' futures minus their constant-velocity extrapolation [N, T_f, 2] and the
-    future masks [N, T_f], over every batch of `loader`."""
-    offsets, masks = [], []
+    """The targets' futures minus their constant-velocity extrapolation [N, T_f, 2] (the
+    `ConstantVelocity` baseline, which the network's anchor equals) and the future masks
+    [N, T_f], over every batch of `loader`."""
+    offsets, masks, cv = [], [], None
     for batch in loader:
-        v = recent_velocity(batch.hist, batch.hist_mask, window)  # [B, 2]
-        t_f = batch.fut.shape[2]
-        horizon = dt * torch.arange(1, t_f + 1, dtype=v.dtype).view(1, -1, 1)
-        offsets.append(batch.fut[:, 0] - horizon * v[:, None])
+        if cv is None:
+            cv = ConstantVelocity(batch.fut.shape[2], dt=dt, window=window)
+        offsets.append(batch.fut[:, 0] - cv(batch)["traj"][:, 0])
         masks.append(batch.fut_mask[:, 0])
     return torch.cat(offsets), torch.cat(masks)
 
@@ -69,19 +70,17 @@ def main() -> None:
     k = args.modes or dm.num_modes
     window, dt = int(cfg.model.net.get("cv_window", 5)), dm.timing.dt
     train, train_mask = cv_offsets(dm.train_dataloader(), window, dt)
-    full = train_mask.all(-1)  # centres from complete futures only
-    centres = kmeans(train[full].flatten(1), k, args.restarts).view(k, *train.shape[1:])
+    train = train[train_mask.all(-1)]  # centres from complete futures only
+    centres = kmeans(train.flatten(1), k, args.restarts).view(k, *train.shape[1:])
     val, val_mask = cv_offsets(dm.val_dataloader(), window, dt)
-    full = val_mask.all(-1)
-    err = torch.linalg.vector_norm(centres[None] - val[full][:, None], dim=-1)  # [N, K, T_f]
-    fde, ade = err[..., -1], err.mean(-1)
-    pick = fde.argmin(1) if dm.convention == "argoverse" else ade.argmin(1)
-    rows = torch.arange(len(err))
-    print(f"fixed offsets from constant velocity, K = {k}, fitted on {int(train_mask.all(-1).sum())} "
-          f"training futures, scored on {len(err)} complete validation futures:")
-    print(f"  minADE_{k} {float(ade[rows, pick].mean()):.3f}   minFDE_{k} "
-          f"{float(fde.min(1).values.mean()):.3f}   (constant velocity alone: minFDE "
-          f"{float(torch.linalg.vector_norm(val[full][:, -1], dim=-1).mean()):.3f})")
+    val = val[val_mask.all(-1)]
+    pred = centres.expand(len(val), *centres.shape)  # [N, K, T_f, 2], the same for every scene
+    best_by = "fde" if dm.convention == "argoverse" else "ade"
+    print(f"fixed offsets from constant velocity, K = {k}, fitted on {len(train)} training "
+          f"futures, scored on {len(val)} complete validation futures:")
+    print(f"  minADE_{k} {float(min_ade(pred, val, k, best_by=best_by)):.3f}   minFDE_{k} "
+          f"{float(min_fde(pred, val, k)):.3f}   (constant velocity alone: minFDE "
+          f"{float(min_fde(torch.zeros_like(val)[:, None], val, 1)):.3f})")
 
 
 if __name__ == "__main__":

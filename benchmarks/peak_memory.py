@@ -31,9 +31,9 @@ def run_job(overrides: list[str]) -> tuple[float, float, int]:
                f"paths.log_dir={out}/logs"]
         start = time.perf_counter()
         proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        _, status, usage = os.wait4(proc.pid, 0)
+        _, status, usage = os.wait4(proc.pid, 0)  # reaps the child: its own rusage, not a sum
         wall = time.perf_counter() - start
-        proc.returncode = os.waitstatus_to_exitcode(status)
+        proc.returncode = os.waitstatus_to_exitcode(status)  # Popen must not wait for it again
     return usage.ru_maxrss / 1024, wall, proc.returncode  # Linux reports ru_maxrss in KiB
 
 
@@ -45,13 +45,12 @@ def parse_variant(text: str) -> tuple[str, list[str]]:
 
 
 def main() -> None:
-    argv = sys.argv[1:]
-    common = argv[argv.index("--") + 1:] if "--" in argv else []
-    argv = argv[:argv.index("--")] if "--" in argv else argv
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("common", nargs="*", help="Hydra overrides of every variant")
     parser.add_argument("--variant", action="append", default=[], type=parse_variant)
     parser.add_argument("--rounds", type=int, default=1)
-    args = parser.parse_args(argv)
+    args = parser.parse_args()
+    common = args.common
     variants = args.variant or [("main job", [])]
     results: dict[str, list[tuple[float, float]]] = {name: [] for name, _ in variants}
     for _ in range(args.rounds):

@@ -147,6 +147,17 @@ class MFPNet(nn.Module):
         temporal nodes [B*A, D] (embedding, frequency filter, temporal encoder)."""
         return self.temporal(self.filter(self.embed(feats, steps_valid)), steps_valid)
 
+    def _encode_agents_chunked(self, feats: Tensor, steps_valid: Tensor) -> Tensor:
+        """`encode_agents` over chunks of at most `chunk_rows` agents (independent here), one
+        alive at a time; training recomputes each in backward instead of keeping its
+        activations."""
+        chunks = -(-feats.shape[0] // self.chunk_rows)
+        parts = zip(feats.chunk(chunks), steps_valid.chunk(chunks), strict=True)
+        if torch.is_grad_enabled():
+            return torch.cat([checkpoint(self.encode_agents, x, v, use_reentrant=False)
+                              for x, v in parts])
+        return torch.cat([self.encode_agents(x, v) for x, v in parts])
+
     def forward(self, batch: SceneBatch) -> dict[str, Tensor]:
         hist, hist_mask, agent_mask = batch.hist, batch.hist_mask, batch.agent_mask
         b, a, t_h, f = hist.shape
@@ -163,15 +174,7 @@ class MFPNet(nn.Module):
                 or torch.jit.is_tracing()):
             nodes = self.encode_agents(feats, steps_valid)
         else:
-            # chunks of at most chunk_rows agents (independent here), one alive at a time;
-            # training recomputes each in backward instead of keeping its activations
-            chunks = -(-b * a // self.chunk_rows)
-            parts = zip(feats.chunk(chunks), steps_valid.chunk(chunks), strict=True)
-            if torch.is_grad_enabled():
-                nodes = torch.cat([checkpoint(self.encode_agents, x, v, use_reentrant=False)
-                                   for x, v in parts])
-            else:
-                nodes = torch.cat([self.encode_agents(x, v) for x, v in parts])
+            nodes = self._encode_agents_chunked(feats, steps_valid)
         nodes = nodes.view(b, a, -1)
         nodes = nodes + self.type_embed(batch.agent_type)
         nodes.select(1, 0).add_(self.target_embed)  # the target flag (agent 0 only)

@@ -336,8 +336,8 @@ class TrajectoryLitModule(L.LightningModule):
                 "epoch %d: val/score_spread=%.4f, the mode scores are nearly the same for every "
                 "scene: the network's outputs have stopped depending on its input (the K modes "
                 "are fixed offsets). This happens when the learning rate is too high for the "
-                "data (model.lr=2e-3 on av1_real); lower model.lr (5e-4 there) and check "
-                "model.warmup_ratio.", self.current_epoch, float(spread))
+                "data (model.lr=2e-3 on av1_real); lower model.lr (1e-3 there, with "
+                "model.warmup_ratio=0.2 and trainer.gradient_clip_val=null).", self.current_epoch, float(spread))
         self.log_dict(values, sync_dist=False)  # torchmetrics already reduced across ranks
 
     def on_validation_epoch_end(self) -> None:

@@ -5,11 +5,15 @@
 #   python -m mfp.run +experiment=av1_real          (data.root defaults to the shared archive)
 #
 # The recipe (measured in experiments/RESULTS.md): batches of 16 and a peak learning rate of
-# 5e-4 for 24 epochs (3,900 steps). The default 2e-3 makes the network input-independent on this
-# data within the first ~40 steps: every scene then gets the same six offsets from the
-# constant-velocity anchor and the same scores (`val/score_spread` ~1e-4; the run warns), and
-# minFDE_6 stalls near 3.2 m. In single-seed trials, neighbours as extra targets (with mirroring)
-# and mirroring alone were behind this recipe at equal compute, so neither is part of it yet.
+# 1e-3 reached after a 20 % warm-up, no gradient clipping, 24 epochs (3,900 steps). The default
+# 2e-3 makes the network input-independent on this data within the first ~40 steps: every scene
+# then gets the same six offsets from the constant-velocity anchor and the same scores
+# (`val/score_spread` ~1e-4; the run warns), and minFDE_6 stalls near 3.2 m. At 5e-4 with the
+# default clipping (norm 1.0, which rescales nearly every step of this model), about one seed in
+# three stays on that plateau for the whole run; with the longer warm-up and without clipping,
+# each of the three seeds tried left it by epoch 3. In single-seed trials, neighbours as extra
+# targets (with mirroring) and mirroring alone were behind the plain recipe at equal compute, so
+# neither is part of it yet.
 defaults:
   - override /data: av1_real
 
@@ -17,12 +21,14 @@ data:
   root: ${oc.env:MFP_AV1_REAL,../shared/data/argoverse1_dev/argoverse1_dev.tar.xz}
   batch_size: 16
 model:
-  lr: 5.0e-4
+  lr: 1.0e-3
+  warmup_ratio: 0.2
   net:
     patch_len: 4
     patch_stride: 2
 trainer:
   max_epochs: 24
+  gradient_clip_val: null
 
 run_name: av1_real
 tags: [table1, av1_real, real_data]

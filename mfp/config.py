@@ -93,6 +93,7 @@ class MFPNetSchema:
     cv_anchor: bool = MISSING
     cv_window: int = MISSING
     input_scale: list[float] | None = None  # divisors of the history features (null: none)
+    offset_speed_floor: float | None = None  # offsets scaled by anchor speed + this (m/s; null: off)
     chunk_rows: int | None = None  # agent encoders in chunks of at most B x A rows (null: one pass)
 
 
@@ -216,6 +217,7 @@ RANGES: dict[str, Range] = {
     "model.net.num_agent_types": _count(),
     "model.net.cv_window": _count(),
     "model.net.chunk_rows": _count(nullable=True),
+    "model.net.offset_speed_floor": Range(low=0.0, low_open=True, integer=False, nullable=True),
     "model.net.window": _count(),
     "model.net.spread": Range(low=0.0, high=1.0, integer=False, high_open=True),
     "model.loss.alpha": Range(low=0.0, integer=False),

@@ -27,6 +27,13 @@ Open choices resolved (beyond those in each part's docstring):
   per-feature scales before the embedding MLP, so that layer sees inputs of order one whatever
   the data set's units: a reparameterisation of its first layer, which changes how fast the
   optimiser moves it. The constant-velocity anchor reads the raw velocities.
+- `offset_speed_floor` (off by default; not in the paper): with the constant-velocity anchor,
+  the head's offsets (positions and velocities) are multiplied by `|v| + floor`, the target's
+  anchor speed in m/s plus a floor, so the network regresses offsets per unit of speed. How far
+  a walker or a car can end up from its constant-velocity extrapolation grows with its speed;
+  with this scaling the same learnt spread of modes carries over to a test scene whose agents
+  move faster than the training scenes' (ETH/UCY's leave-one-out folds), and the floor keeps a
+  standing agent's modes from collapsing onto its position.
 - `chunk_rows` (off by default; memory, not modelling): a batch with more than that many agent
   rows (B x A, padding included) runs the per-agent encoders (embedding, filter, temporal
   branches) in chunks of at most that many rows, and in training each chunk is checkpointed:
@@ -98,6 +105,7 @@ class MFPNet(nn.Module):
         cv_anchor: bool = True,
         cv_window: int = 5,
         input_scale: Sequence[float] | None = None,
+        offset_speed_floor: float | None = None,
         chunk_rows: int | None = None,
         dt: float = 0.1,
     ) -> None:
@@ -111,6 +119,11 @@ class MFPNet(nn.Module):
         else:
             self.input_scale = None
         self.cv_anchor, self.cv_window = bool(cv_anchor), int(cv_window)
+        if offset_speed_floor is not None and (not self.cv_anchor or offset_speed_floor <= 0):
+            raise ValueError(f"offset_speed_floor scales the offsets from the constant-velocity "
+                             f"anchor: it needs cv_anchor=True and a floor > 0 m/s, got "
+                             f"{offset_speed_floor!r} with cv_anchor={cv_anchor}")
+        self.offset_speed_floor = None if offset_speed_floor is None else float(offset_speed_floor)
         if chunk_rows is not None and int(chunk_rows) < 1:
             raise ValueError(f"chunk_rows must be a positive agent-row count or None, "
                              f"got {chunk_rows!r}")
@@ -187,6 +200,9 @@ class MFPNet(nn.Module):
             # velocity of its last cv_window observed steps), so training starts from the
             # kinematic floor instead of from zero; cv_anchor=False regresses positions directly.
             v = recent_velocity(hist, hist_mask, self.cv_window).view(b, 1, 1, 2)
+            if self.offset_speed_floor is not None:  # offsets per m/s of the anchor's speed
+                speed = v.norm(dim=-1, keepdim=True) + self.offset_speed_floor  # [B, 1, 1, 1]
+                out["traj"], out["vel"] = out["traj"] * speed, out["vel"] * speed
             out["traj"] = torch.addcmul(out["traj"], self.horizon.view(1, 1, -1, 1), v)
             out["vel"] = out["vel"] + v
         return out

@@ -205,6 +205,35 @@ def test_input_scale_needs_one_positive_divisor_per_feature(bad) -> None:
         _net(input_scale=bad)
 
 
+def test_offset_speed_floor_scales_the_offsets_by_the_anchor_speed(scene) -> None:
+    """With `offset_speed_floor`, each mode's offset from the constant-velocity anchor (positions
+    and velocities) is the unscaled network's offset times |v| + floor, v the anchor velocity;
+    the parameters are the same, and a standing target keeps offsets of `floor` times the
+    unscaled ones."""
+    from mfp.model.baselines import recent_velocity
+
+    batch = collate_scenes([scene(a, 20, 30, seed=a) for a in (3, 8)])
+    scaled, plain = _net(offset_speed_floor=0.5), _net()
+    assert scaled.state_dict().keys() == plain.state_dict().keys()
+    v = recent_velocity(batch.hist, batch.hist_mask, plain.cv_window).view(-1, 1, 1, 2)
+    assert bool((v.norm(dim=-1) > 0.5).all())  # moving targets: the scaling is visible
+    horizon = plain.horizon.view(1, 1, -1, 1)
+    with torch.no_grad():
+        got, want = scaled(batch), plain(batch)
+    speed = v.norm(dim=-1, keepdim=True) + 0.5
+    torch.testing.assert_close(got["traj"] - horizon * v, (want["traj"] - horizon * v) * speed,
+                               atol=1e-4, rtol=1e-5)
+    torch.testing.assert_close(got["vel"] - v, (want["vel"] - v) * speed, atol=1e-4, rtol=1e-5)
+    torch.testing.assert_close(got["logits"], want["logits"])
+
+
+@pytest.mark.parametrize("kw", [dict(offset_speed_floor=0.0), dict(offset_speed_floor=-1.0),
+                                dict(offset_speed_floor=0.5, cv_anchor=False)])
+def test_offset_speed_floor_needs_the_anchor_and_a_positive_floor(kw) -> None:
+    with pytest.raises(ValueError, match="offset_speed_floor scales the offsets"):
+        _net(**kw)
+
+
 def _values_and_grads(net: MFPNet, batch) -> tuple[dict, dict]:
     net.zero_grad()
     out = net(batch)

@@ -4,6 +4,10 @@
 #   python -m mfp.run -m +experiment=ethucy data.fold=eth,hotel,univ,zara1,zara2
 # 2.5 Hz, 8 observed + 12 future steps. Scenes are rotated at random while training (every
 # published ETH/UCY model augments this way; pedestrians have no preferred direction).
+# The modes' offsets from the constant-velocity anchor scale with the pedestrian's speed
+# (model.net.offset_speed_floor, m/s): each fold tests on a scene the model never saw, and the
+# held-out walkers are often faster than the training folds' (ETH's most of all), so offsets in
+# metres learnt on slower walkers would be too narrow for them (measured in RESULTS.md).
 defaults:
   - override /data: ethucy
 
@@ -14,6 +18,7 @@ model:
   net:
     patch_len: 2         # 0.8 s trend windows over the 3.2 s history
     patch_stride: 1
+    offset_speed_floor: 0.5
 
 run_name: ethucy
 tags: [ethucy, real_data, best_of_20]

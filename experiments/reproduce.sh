@@ -74,9 +74,13 @@ case "${1:-}" in
     # budget: EPOCHS_ETH epochs of ETH_BATCHES random batches of 64 (a fold trains on ~30k
     # windows), each target with its ETH_NEIGHBORS nearest pedestrians (the experiment's default
     # is 64; crowded UNIV frames cost ~3x more per step with it)
-    $PY -m mfp.run -m +experiment=ethucy data.root="$ETH" data.fold="$FOLDS" seed="$SEEDS" \
-      trainer.max_epochs="${EPOCHS_ETH:-2}" +trainer.limit_train_batches="${ETH_BATCHES:-80}" \
-      data.source.max_neighbors="${ETH_NEIGHBORS:-16}" paths.log_dir="$LOGS/ethucy" || true
+    # (seed-major, two jobs at a time with one thread each: every fold has seed 1 before any
+    # has seed 2)
+    OMP_NUM_THREADS=1 $PY -m mfp.run -m +experiment=ethucy data.root="$ETH" seed="$SEEDS" \
+      data.fold="$FOLDS" trainer.max_epochs="${EPOCHS_ETH:-6}" \
+      +trainer.limit_train_batches="${ETH_BATCHES:-80}" \
+      data.source.max_neighbors="${ETH_NEIGHBORS:-16}" hydra/launcher=joblib hydra.launcher.n_jobs=2 \
+      paths.log_dir="$LOGS/ethucy" || true
     $PY -m mfp.run -m data=ethucy data.root="$ETH" data.fold="$FOLDS" +experiment=baseline_cv \
       data.source.max_neighbors="${ETH_NEIGHBORS:-16}" paths.log_dir="$LOGS/ethucy"
     ;;

@@ -1,0 +1,72 @@
+"""Which lateral outcomes a trained model's modes cover: left and right turns on validation scenes.
+
+Usage: python benchmarks/mode_coverage.py CHECKPOINT [--lateral 2.0] [--split val]
+  e.g. python benchmarks/mode_coverage.py logs/repro/av1_real/train/runs/<run>/checkpoints/last.ckpt
+
+Winner-takes-all gives each mode the scenes it is closest to, so the K modes can settle on an
+uneven share of the outcomes: on av1_real a run may keep one mode for left turns and none for
+right turns. In the target frame (heading along +x, y to the left) this prints, per mode, the
+mean endpoint y and the mean probability, and beside the share of ground-truth endpoints more
+than `--lateral` metres to either side, the share of scenes where at least one mode ends there.
+A side whose ground-truth share is well above its covered share is missed on most of its scenes.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import torch
+import yaml
+from omegaconf import OmegaConf
+
+from mfp.build import build_datamodule, build_net
+from mfp.checkpoints import load_checkpoint, load_weights
+
+
+def lateral_coverage(end_y: torch.Tensor, gt_y: torch.Tensor, lateral: float) -> dict[str, float]:
+    """end_y [N, K] the modes' endpoint y, gt_y [N] the ground truth's -> shares of the N scenes:
+    `gt_left` / `gt_right` (ground truth beyond +lateral / -lateral) and `covered_left` /
+    `covered_right` (some mode beyond it)."""
+    return {
+        "gt_left": float((gt_y > lateral).float().mean()),
+        "gt_right": float((gt_y < -lateral).float().mean()),
+        "covered_left": float((end_y > lateral).any(1).float().mean()),
+        "covered_right": float((end_y < -lateral).any(1).float().mean()),
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("checkpoint")
+    parser.add_argument("--lateral", type=float, default=2.0, help="metres to either side")
+    parser.add_argument("--split", default="val", choices=("val", "test"))
+    args = parser.parse_args()
+    ckpt = load_checkpoint(args.checkpoint)
+    cfg = OmegaConf.create(yaml.safe_load(ckpt["mfp"]["config"]))
+    dm = build_datamodule(cfg, roles=[args.split])
+    dm.prepare_data()
+    dm.setup("validate" if args.split == "val" else "test")
+    net = build_net(cfg, dm)
+    load_weights(net, args.checkpoint, ckpt=ckpt)
+    net.eval()
+    loader = dm.val_dataloader() if args.split == "val" else dm.test_dataloader()
+    end_y, gt_y, probs = [], [], []
+    with torch.no_grad():
+        for batch in loader:
+            out = net(batch)
+            valid = batch.fut_mask[:, 0, -1]  # scenes whose last future step is observed
+            end_y.append(out["traj"][valid, :, -1, 1])
+            gt_y.append(batch.fut[valid, 0, -1, 1])
+            probs.append(out["logits"][valid].softmax(-1))
+    end, gt, p = torch.cat(end_y), torch.cat(gt_y), torch.cat(probs)
+    cov = lateral_coverage(end, gt, args.lateral)
+    print(f"{len(gt)} {args.split} scenes with a final future step, K = {end.shape[1]}")
+    print("  per mode, mean endpoint y (m): " + " ".join(f"{v:6.2f}" for v in end.mean(0).tolist()))
+    print("  per mode, mean probability:    " + " ".join(f"{v:6.3f}" for v in p.mean(0).tolist()))
+    for side in ("left", "right"):
+        print(f"  {side:5s} beyond {args.lateral:g} m: ground truth {cov['gt_' + side]:.3f} of "
+              f"scenes, some mode there {cov['covered_' + side]:.3f}")
+
+
+if __name__ == "__main__":
+    main()

@@ -16,11 +16,9 @@ from __future__ import annotations
 import argparse
 
 import torch
-import yaml
-from omegaconf import OmegaConf
 
 from mfp.build import build_datamodule, build_net
-from mfp.checkpoints import load_checkpoint, load_weights
+from mfp.checkpoints import load_checkpoint, load_weights, saved_config
 
 
 def lateral_coverage(end_y: torch.Tensor, gt_y: torch.Tensor, lateral: float) -> dict[str, float]:
@@ -42,7 +40,7 @@ def main() -> None:
     parser.add_argument("--split", default="val", choices=("val", "test"))
     args = parser.parse_args()
     ckpt = load_checkpoint(args.checkpoint)
-    cfg = OmegaConf.create(yaml.safe_load(ckpt["mfp"]["config"]))
+    cfg = saved_config(ckpt, args.checkpoint)
     dm = build_datamodule(cfg, roles=[args.split])
     dm.prepare_data()
     dm.setup("validate" if args.split == "val" else "test")

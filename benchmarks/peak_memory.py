@@ -1,8 +1,8 @@
 """Peak resident memory and wall time of whole `python -m mfp.run` jobs, side by side.
 
-Usage: python benchmarks/peak_memory.py [--variant "NAME=OVERRIDES" ...] [--rounds 1] [-- COMMON ...]
+Usage: python benchmarks/peak_memory.py [--variant "NAME=OVERRIDES" ...] [--rounds 1] [COMMON ...]
   e.g. python benchmarks/peak_memory.py --variant "default=" \
-         --variant "checkpointed=model.net.checkpoint_rows=1024" -- trainer.max_epochs=2
+         --variant "chunked=model.net.chunk_rows=1024" -- trainer.max_epochs=2
 
 Each variant runs as its own child process (`python -m mfp.run COMMON OVERRIDES`, output in a
 temporary run directory), so its peak is that process's alone: `os.wait4` returns the child's

@@ -22,7 +22,7 @@ import hydra
 import torch
 import yaml
 from lightning.pytorch.plugins.io import TorchCheckpointIO
-from omegaconf import OmegaConf
+from omegaconf import DictConfig, OmegaConf
 from torch import nn
 
 log = logging.getLogger(__name__)
@@ -83,6 +83,18 @@ def load_checkpoint(path: str | os.PathLike) -> dict:
         raise CheckpointMismatchError(
             f"cannot read checkpoint {path}: {type(err).__name__}: {err}. The file is damaged or "
             "not a Lightning checkpoint; pick another (e.g. the run's last.ckpt)") from err
+
+
+def saved_config(ckpt: dict, path: str | os.PathLike, fix: str = "") -> DictConfig:
+    """The composed run config that `mfp.run` stores in its checkpoints
+    (`checkpoint['mfp']['config']`); a checkpoint without one is a CheckpointMismatchError
+    naming the file, with `fix` (what the caller can do instead) appended."""
+    saved = (ckpt.get("mfp") or {}).get("config") if isinstance(ckpt, dict) else None
+    if not saved:
+        raise CheckpointMismatchError(
+            f"checkpoint {path} carries no run config (checkpoint['mfp']['config']): only "
+            f"checkpoints written by `python -m mfp.run` can be rebuilt from the file alone{fix}")
+    return OmegaConf.create(yaml.safe_load(saved))
 
 
 def net_state_dict(ckpt: dict) -> dict:

@@ -40,12 +40,10 @@ from pathlib import Path
 
 import numpy as np
 import torch
-import yaml
-from omegaconf import OmegaConf
 from torch import nn
 
 from mfp.build import build_datamodule, build_net
-from mfp.checkpoints import CheckpointMismatchError, load_checkpoint, load_weights
+from mfp.checkpoints import load_checkpoint, load_weights, saved_config
 from mfp.data.batch import AGENT_TYPES, Scene, collate_scenes
 from mfp.data.frames import to_global_frame_batch
 from mfp.data.sources._inputs import select_neighbours
@@ -119,13 +117,8 @@ class Predictor:
         if package is not None and backend != "aoti":
             raise ValueError("package= is an AOTInductor package: pass backend='aoti' with it")
         ckpt = load_checkpoint(path)
-        saved = (ckpt.get("mfp") or {}).get("config") if isinstance(ckpt, dict) else None
-        if not saved:
-            raise CheckpointMismatchError(
-                f"checkpoint {path} carries no run config (checkpoint['mfp']['config']): only "
-                "checkpoints written by `python -m mfp.run` can be loaded by name; otherwise build "
-                "the network yourself and use Predictor(net, InputRules(...))")
-        cfg = OmegaConf.create(yaml.safe_load(saved))
+        cfg = saved_config(ckpt, path, fix="; otherwise build the network yourself and use "
+                                           "Predictor(net, InputRules(...))")
         datamodule = build_datamodule(cfg)  # lazy: nothing is read or built
         net = build_net(cfg, datamodule)
         load_weights(net, path, ckpt=ckpt)

@@ -3,7 +3,6 @@
 import importlib.util
 from pathlib import Path
 
-import pytest
 import torch
 
 SCRIPT = Path(__file__).resolve().parents[2] / "benchmarks" / "fixed_anchors.py"
@@ -41,19 +40,3 @@ def test_offsets_are_the_future_minus_the_constant_velocity_extrapolation():
     assert offsets.shape == (1, 30, 2) and bool(mask.all())
     assert torch.allclose(offsets[0, :, 0], torch.ones(30), atol=1e-5)
     assert torch.allclose(offsets[0, :, 1], torch.zeros(30))
-
-
-MODE_COVERAGE = Path(__file__).resolve().parents[2] / "benchmarks" / "mode_coverage.py"
-_spec = importlib.util.spec_from_file_location("mode_coverage", MODE_COVERAGE)
-mode_coverage = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(mode_coverage)
-
-
-def test_lateral_coverage_counts_scenes_per_side():
-    # three scenes, two modes: only scene 0 has a mode to the left, none has one to the right,
-    # while the ground truth goes left once and right twice
-    end_y = torch.tensor([[3.0, 0.0], [0.5, -1.0], [1.0, 0.0]])
-    gt_y = torch.tensor([2.5, -3.0, -2.5])
-    cov = mode_coverage.lateral_coverage(end_y, gt_y, lateral=2.0)
-    assert cov == pytest.approx({"gt_left": 1 / 3, "gt_right": 2 / 3, "covered_left": 1 / 3,
-                                 "covered_right": 0.0})

@@ -2,6 +2,7 @@
 
     python benchmarks/backends.py data=av1_real data.root=../shared/data/argoverse1_dev/argoverse1_dev.tar.xz
     python benchmarks/backends.py ckpt_path=path/to/last.ckpt --rounds 5 --batch-sizes 1 32
+    python benchmarks/backends.py --backends eager aoti aoti:frozen --batch-sizes 1 32 64
 
 Positional arguments are Hydra overrides of `python -m mfp.run task=bench` (network, weights and
 scenes are built from them by mfp.tasks.bench, as task=bench builds them; bench.* options such
@@ -9,7 +10,9 @@ as threads, agents and the compile_* inductor options apply). `task=bench` times
 beside eager; this times all three on the same batches: per batch size, `--rounds` rounds of
 the bench's timing loop (`mfp.bench.timing.time_runners`: warm-up, then timed forwards in runs
 of consecutive calls, alternating between the runners), so machine load hits every backend
-alike. Reported per batch size and backend: the median over rounds of each round's median, and
+alike. `--backends` picks the runners (eager is always timed, as the reference); a `:frozen`
+or `:unfrozen` suffix sets the compile's inductor freezing (`bench.compile_freezing`) for that
+runner alone, so both settings of the same backend run side by side. Reported per batch size and backend: the median over rounds of each round's median, and
 of the per-round ratios to eager; compile times (the AOTI package once, torch.compile per batch size) apart; the load
 average before and after.
 """
@@ -28,7 +31,7 @@ from pathlib import Path
 def main(args: argparse.Namespace) -> dict:
     import torch
 
-    from mfp.bench.backends import first_calls, make_runner
+    from mfp.bench.backends import make_runner
     from mfp.bench.scenes import make_batch, scenes_with_agents
     from mfp.bench.timing import time_runners
     from mfp.build import compose_config
@@ -46,15 +49,26 @@ def main(args: argparse.Namespace) -> dict:
                  "agents": int(cfg.bench.agents), "backends": {}, "ms": {}, "ratio": {}}
     runners = {}
     with tempfile.TemporaryDirectory() as tmp:
-        for backend in ("eager", "compile", "aoti"):
-            runners[f"model[{backend}]"], facts = make_runner(net, backend, bench_cfg, scenes,
-                                                              Path(tmp))
-            out["backends"][backend] = facts
+        for name in ["eager", *(b for b in args.backends if b != "eager")]:
+            backend, _, variant = name.partition(":")
+            if variant not in ("", "frozen", "unfrozen"):
+                raise SystemExit(f"--backends {name}: the suffix must be :frozen or :unfrozen")
+            variant_cfg = dict(bench_cfg)
+            if variant:
+                variant_cfg["compile_freezing"] = variant == "frozen"
+            out_dir = Path(tmp) / name.replace(":", "_")
+            out_dir.mkdir()
+            runners[f"model[{name}]"], facts = make_runner(net, backend, variant_cfg, scenes,
+                                                           out_dir)
+            out["backends"][name] = facts
         for size in args.batch_sizes:
             batch = make_batch(scenes, size)
-            entry: dict = {}
-            first_calls(runners, batch, entry, out["backends"]["compile"])
-            out["backends"]["compile"][f"compile_s[{size}]"] = entry.get("compile_s")
+            for name, facts in out["backends"].items():  # torch.compile compiles per size
+                if name.partition(":")[0] == "compile":
+                    t0 = time.perf_counter()
+                    with torch.inference_mode():
+                        runners[f"model[{name}]"](batch)
+                    facts[f"compile_s[{size}]"] = round(time.perf_counter() - t0, 1)
             rounds = [time_runners(runners, batch, args.warmup, args.iters)
                       for _ in range(args.rounds)]
             for name in runners:
@@ -69,6 +83,9 @@ def main(args: argparse.Namespace) -> dict:
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("overrides", nargs="*")
+    parser.add_argument("--backends", nargs="+", default=["eager", "compile", "aoti"],
+                        help="runners beside eager: compile, aoti, onnxruntime, with an optional "
+                             ":frozen / :unfrozen suffix (inductor freezing)")
     parser.add_argument("--batch-sizes", type=int, nargs="+", default=[1, 32])
     parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--warmup", type=int, default=10)

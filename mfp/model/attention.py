@@ -68,6 +68,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from mfp.model.dropout import Dropout
 from mfp.model.fused import linear, weight_and_bias
 from mfp.model.packed import PackedLinear
 from mfp.model.scores import mix_scores, pair_gate, softmax_lastdim
@@ -201,7 +202,7 @@ class SelectiveAttention(nn.Module):
         self.q = nn.Linear(dim, dim)
         self.kv = nn.Linear(dim, 2 * dim)
         self.out = nn.Linear(dim, dim)
-        self.attn_drop = nn.Dropout(dropout)
+        self.attn_drop = Dropout(dropout)
         if mode == "selective":
             self.gate_q = nn.Linear(dim, gate_hidden)  # W_a and the first-layer bias c
             self.gate_k = nn.Linear(dim, gate_hidden, bias=False)  # W_b

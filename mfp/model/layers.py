@@ -22,6 +22,7 @@ import torch
 from torch import Tensor, nn
 
 from mfp.model.attention import AttentionMask, SelectiveAttention
+from mfp.model.dropout import Dropout
 from mfp.model.fused import linear, weight_and_bias
 
 
@@ -70,10 +71,10 @@ class AttentionBlock(nn.Module):
         self.ffn = nn.Sequential(
             nn.Linear(dim, ffn_mult * dim),
             nn.GELU(),
-            nn.Dropout(dropout),
+            Dropout(dropout),
             nn.Linear(ffn_mult * dim, dim),
         )
-        self.drop = nn.Dropout(dropout)
+        self.drop = Dropout(dropout)
 
     def forward(self, x: Tensor, mask: AttentionMask, context: Tensor | None = None, *,
                 last_only: bool = False) -> Tensor:

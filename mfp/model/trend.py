@@ -37,16 +37,28 @@ class TrendPatcher(nn.Module):
         self.patch_len, self.stride = patch_len, stride
         self.pad = max(stride, patch_len - seq_len)
         self.num_patches = (seq_len + self.pad - patch_len) // stride + 1
+        self.seq_len = seq_len
         self.mlp = MLP(patch_len * channels, dim, dim)
-        # [N_p * P]: the step read at each position of each window; positions past the last
-        # step (the end padding) read the last step
-        starts = torch.arange(self.num_patches) * stride
-        steps = (starts[:, None] + torch.arange(patch_len)[None, :]).clamp(max=seq_len - 1)
-        self.register_buffer("window_steps", steps.flatten(), persistent=False)
+        # one index tensor per device; not a buffer: weight averaging (EMA, SWA) averages
+        # buffers too, and an averaged integer index is truncated (19 * 0.99 + 19 * 0.01 -> 18)
+        self._steps: dict[torch.device, Tensor] = {}
+
+    def window_steps(self, device: torch.device) -> Tensor:
+        """[N_p * P] int64: the step read at each position of each window; positions past the
+        last step (the end padding) read the last step."""
+        steps = self._steps.get(device)
+        if steps is None or torch.compiler.is_compiling() or torch.compiler.is_exporting():
+            with torch.inference_mode(False):  # usable in and outside inference mode
+                starts = torch.arange(self.num_patches, device=device) * self.stride
+                steps = (starts[:, None] + torch.arange(self.patch_len, device=device)).clamp(
+                    max=self.seq_len - 1).flatten()
+            if not (torch.compiler.is_compiling() or torch.compiler.is_exporting()):
+                self._steps[device] = steps
+        return steps
 
     def _windows(self, x: Tensor) -> Tensor:
         """[B', T_h, ...] -> [B', N_p, P, ...] with end replication padding."""
-        windows = x.index_select(1, self.window_steps)  # [B', N_p * P, ...]
+        windows = x.index_select(1, self.window_steps(x.device))  # [B', N_p * P, ...]
         return windows.view(x.shape[0], self.num_patches, self.patch_len, *x.shape[2:])
 
     def patches(self, e: Tensor, valid: Tensor) -> tuple[Tensor, Tensor]:

@@ -285,3 +285,20 @@ def test_chunked_evaluation_gives_the_same_outputs(scene, monkeypatch) -> None:
     assert rows == [6, 6, 6, 6]  # ceil(24 / 7) = 4 chunks of at most 7 rows
     with torch.no_grad():
         _close(got, _net()(batch))
+
+
+def test_weight_averaging_of_unchanged_weights_keeps_the_outputs(scene) -> None:
+    """EMA / SWA average the buffers too (Lightning's EMAWeightAveraging does): every buffer
+    must survive averaging with itself, which an integer one would not (truncation)."""
+    from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
+
+    torch.manual_seed(0)
+    net = MFPNet(hidden=16, heads=2, gate_hidden=4, ffn_mult=2, num_modes=2).eval()
+    averaged = AveragedModel(net, multi_avg_fn=get_ema_multi_avg_fn(0.9), use_buffers=True)
+    for _ in range(3):
+        averaged.update_parameters(net)
+    batch = collate_scenes([scene(4, 20, 30), scene(3, 20, 30, seed=1)])
+    with torch.inference_mode():
+        want, got = net(batch), averaged.module.eval()(batch)
+    for key in want:
+        torch.testing.assert_close(got[key], want[key])

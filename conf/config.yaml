@@ -41,6 +41,7 @@ export:                # task=export (mfp/export.py): formats and the parity tol
   atol: 1.0e-4
   opset: 18
   aoti:                  # inductor options of the AOTInductor compile (mfp.export.aoti_options)
-    freezing: false        # true: weights folded as constants, linears prepacked for oneDNN (as bench.compile_freezing)
+    freezing: false        # true: weights folded as constants, linears prepacked for oneDNN (as bench.compile_freezing):
+                           # the throughput package (0.76x eager at batch 32 against 1.10x; 0.53x at batch 1 against 0.43x)
     max_autotune: false    # benchmark GEMM templates per shape (slower compile)
     threads: null          # OpenMP threads compiled into the kernels (null: this process's torch threads)

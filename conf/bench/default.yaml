@@ -18,7 +18,8 @@ bf16: false               # also eager under CPU bf16 autocast: speed-up and min
 onnx_path: null           # onnxruntime backend: an existing model.onnx (null: export one first)
 aoti_path: null           # aoti backend: an existing model.aoti.pt2 (null: compile one first, with the compile_* options)
 compile_mode: null        # torch.compile (and aoti) mode (null, max-autotune-no-cudagraphs, ...): its inductor options
-compile_freezing: false   # inductor freezing (compile and aoti): weights constant-folded, linears prepacked for oneDNN (inference only)
+compile_freezing: false   # inductor freezing (compile and aoti): weights constant-folded, linears prepacked for oneDNN (inference only);
+                          # faster from batch ~32, slower at batch 1 (experiments/RESULTS.md, Table 3 section)
 compile_cpp_wrapper: true  # inductor cpp_wrapper: the compiled graph is launched from C++, not Python (faster calls)
 onnx_spinning: false      # onnxruntime intra-op threads spin while idle (lower latency, but steals a shared CPU)
 compare: []               # experiment overlays timed beside the model, e.g. [attention_dense, attention_sparse]

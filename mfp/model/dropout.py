@@ -2,9 +2,10 @@
 
 `dropout(x, p, training)` has the distribution of `F.dropout`: each element is zeroed with
 probability p and the others scaled by 1 / (1 - p), independently. PyTorch's CPU dropout draws
-one Mersenne-Twister number per element in a serial loop (`bernoulli_`), ~2-10 ns an element:
-in a training step at batch 64 its 32 calls (four per attention block: the attention map, the
-FFN's 4D-wide hidden tensor and both residual branches) take about a quarter of the step. Here
+one random number per element (`bernoulli_`), ~8-10 ns an element on the 2-core AMD EPYC
+measured: in a training step at batch 64 its 32 calls (four per attention block: the attention
+map, the FFN's 4D-wide hidden tensor and both residual branches) take about a quarter of the
+step. Here
 each 64-bit draw of the same generator (`random_` on int64, 63 random bits) is cut into four
 15-bit uniforms, and an element is dropped when its uniform falls below round(p * 2^15): the
 drop probability is p rounded to a multiple of 2^-15 (0.1 -> 0.100006). The draws come from

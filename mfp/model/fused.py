@@ -87,8 +87,9 @@ _ONEDNN_WEIGHT_GRAD_ASPECT = 3
 
 
 def _weight_gradient(grad: Tensor, x: Tensor) -> Tensor:
-    """grad^T x: grad [N, out], x [N, in] -> [out, in]. oneDNN reads both operands transposed
-    (strided views, no copy), and runs fastest with the narrower side as its rows."""
+    """grad^T x: grad [N, out], x [N, in] -> [out, in]. Both operands go to oneDNN as transposed
+    views (the primitive copies its input operand into a contiguous one, still faster than
+    MKL here), with the narrower side as the rows, the faster orientation measured."""
     out_features, in_features = grad.shape[1], x.shape[1]
     if max(out_features, in_features) < _ONEDNN_WEIGHT_GRAD_ASPECT * min(out_features,
                                                                          in_features):

@@ -7,14 +7,16 @@
 Positional arguments are Hydra overrides of `python -m mfp.run task=bench` (network, weights and
 scenes are built from them by mfp.tasks.bench, as task=bench builds them; bench.* options such
 as threads, agents and the compile_* inductor options apply). `task=bench` times one backend
-beside eager; this times all three on the same batches: per batch size, `--rounds` rounds of
+beside eager; this times several on the same batches (by default eager, compile and aoti): per batch size, `--rounds` rounds of
 the bench's timing loop (`mfp.bench.timing.time_runners`: warm-up, then timed forwards in runs
 of consecutive calls, alternating between the runners), so machine load hits every backend
-alike. `--backends` picks the runners (eager is always timed, as the reference); a `:frozen`
-or `:unfrozen` suffix sets the compile's inductor freezing (`bench.compile_freezing`) for that
-runner alone, so both settings of the same backend run side by side. Reported per batch size and backend: the median over rounds of each round's median, and
-of the per-round ratios to eager; compile times (the AOTI package once, torch.compile per batch size) apart; the load
-average before and after.
+alike. `--backends` picks the runners (eager is always timed, as the reference); suffixes set
+bench options for that runner alone, so settings of one backend run side by side: `:frozen` /
+`:unfrozen` the inductor freezing (`bench.compile_freezing`), `:autotune` the
+max-autotune-no-cudagraphs mode (`bench.compile_mode`), e.g. `aoti:frozen:autotune`.
+Reported per batch size and backend: the median over rounds of each round's median, and of
+the per-round ratios to eager; compile times (the AOTI package once, torch.compile per batch
+size) apart; the load average before and after.
 """
 
 from __future__ import annotations
@@ -26,6 +28,22 @@ import statistics
 import tempfile
 import time
 from pathlib import Path
+
+# runner suffixes: the bench options they set for that runner alone
+VARIANTS = {"frozen": {"compile_freezing": True}, "unfrozen": {"compile_freezing": False},
+            "autotune": {"compile_mode": "max-autotune-no-cudagraphs"}}
+
+
+def runner_options(name: str, bench_cfg: dict) -> tuple[str, dict]:
+    """`backend:suffix:...` -> (backend, the bench options with the suffixes' settings)."""
+    backend, *variants = name.split(":")
+    options = dict(bench_cfg)
+    for variant in variants:
+        if variant not in VARIANTS:
+            raise SystemExit(f"--backends {name}: a suffix must be one of "
+                             f"{', '.join(':' + v for v in VARIANTS)}")
+        options.update(VARIANTS[variant])
+    return backend, options
 
 
 def main(args: argparse.Namespace) -> dict:
@@ -50,12 +68,7 @@ def main(args: argparse.Namespace) -> dict:
     runners = {}
     with tempfile.TemporaryDirectory() as tmp:
         for name in ["eager", *(b for b in args.backends if b != "eager")]:
-            backend, _, variant = name.partition(":")
-            if variant not in ("", "frozen", "unfrozen"):
-                raise SystemExit(f"--backends {name}: the suffix must be :frozen or :unfrozen")
-            variant_cfg = dict(bench_cfg)
-            if variant:
-                variant_cfg["compile_freezing"] = variant == "frozen"
+            backend, variant_cfg = runner_options(name, bench_cfg)
             out_dir = Path(tmp) / name.replace(":", "_")
             out_dir.mkdir()
             runners[f"model[{name}]"], facts = make_runner(net, backend, variant_cfg, scenes,
@@ -84,8 +97,8 @@ if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("overrides", nargs="*")
     parser.add_argument("--backends", nargs="+", default=["eager", "compile", "aoti"],
-                        help="runners beside eager: compile, aoti, onnxruntime, with an optional "
-                             ":frozen / :unfrozen suffix (inductor freezing)")
+                        help="runners beside eager: compile, aoti, onnxruntime, with optional "
+                             "suffixes :frozen / :unfrozen (inductor freezing), :autotune")
     parser.add_argument("--batch-sizes", type=int, nargs="+", default=[1, 32])
     parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--warmup", type=int, default=10)

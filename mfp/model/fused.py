@@ -18,18 +18,10 @@ other operators evict the GEMMs' operands). It pays off from about 2 M multiply-
 (rows x in x out) per call, so smaller calls (`FUSED_MIN_WORK`) keep the plain path: at batch 1
 (17 agents) the temporal encoder's GEMMs over 357 / 187 token rows are fused and the rest is
 not; at batch 32 nearly every Linear is (`task=bench` measures both). The result is the same
-function (outputs equal to float rounding, tested).
-
-In training the same calls run as `_OneDnnLinear`, an autograd Function whose forward is the
-primitive without the activation (autograd applies that, keeping its input as it does after
-`F.linear`) and whose backward computes the input gradient with the primitive too
-(grad @ W as a linear on W's transposed view) and, for weights at least 3x wider than tall
-or the reverse (the FFN's), the weight gradient as well (a reduction over the rows, read as
-transposed views; `mm` for squarer weights, where MKL is the faster one). It saves the input and the
-weight for backward, as `F.linear` does; the gradients are equal to float rounding (tested).
-Everywhere else the plain ops run: under autocast (the primitive would ignore it), while
-tracing, compiling or exporting (those graphs keep standard ops; inductor fuses them itself),
-off CPU, or where oneDNN is missing.
+function (outputs equal to float rounding, tested). Everywhere else the plain ops run: whenever
+autograd records (training), under autocast (the primitive would ignore it), while tracing,
+compiling or exporting (those graphs keep standard ops; inductor fuses them itself), off CPU,
+or where oneDNN is missing.
 """
 
 from __future__ import annotations
@@ -60,67 +52,18 @@ def set_fused(enabled: bool) -> bool:
     return previous
 
 
-def onednn_eligible(x: Tensor, out_features: int) -> bool:
-    """Whether `affine` takes a oneDNN path for input `x` and `out_features` outputs: eager
-    CPU fp32 with oneDNN available, on a call of at least `FUSED_MIN_WORK` (in inference the
-    fused primitive, in training `_OneDnnLinear`)."""
+def fused_active(x: Tensor, out_features: int) -> bool:
+    """Whether `affine` takes the oneDNN path for input `x` and `out_features` outputs: eager
+    CPU fp32 inference with oneDNN available, on a call of at least `FUSED_MIN_WORK`."""
     # the size test first: it is the one that fails for small inputs, and each test costs time;
     # a symbolic size (torch.export, dynamic compile) must not become a guard: plain path
     numel = x.numel()
     return (type(numel) is int and numel * out_features >= FUSED_MIN_WORK and x.dim() >= 2
             and _enabled and _ONEDNN and torch.backends.mkldnn.enabled
-            and x.device.type == "cpu"
+            and not torch.is_grad_enabled() and x.device.type == "cpu"
             and x.dtype == torch.float32 and not torch.is_autocast_enabled("cpu")
             and not torch.jit.is_tracing() and not torch.jit.is_scripting()
             and not torch.compiler.is_compiling() and not torch.compiler.is_exporting())
-
-
-def fused_active(x: Tensor, out_features: int) -> bool:
-    """Whether `affine` runs the fused inference primitive (no autograd recording)."""
-    return not torch.is_grad_enabled() and onednn_eligible(x, out_features)
-
-
-# out / in (or in / out) from which the weight gradient's reduction over rows runs faster in
-# oneDNN than in MKL's mm (measured at 12-23 K rows: 1.5x at 64 <-> 256, 1.2x at 64 -> 224,
-# even at 64 -> 144, slower for square weights)
-_ONEDNN_WEIGHT_GRAD_ASPECT = 3
-
-
-def _weight_gradient(grad: Tensor, x: Tensor) -> Tensor:
-    """grad^T x: grad [N, out], x [N, in] -> [out, in]. Both operands go to oneDNN as transposed
-    views (the primitive copies its input operand into a contiguous one, still faster than
-    MKL here), with the narrower side as the rows, the faster orientation measured."""
-    out_features, in_features = grad.shape[1], x.shape[1]
-    if max(out_features, in_features) < _ONEDNN_WEIGHT_GRAD_ASPECT * min(out_features,
-                                                                         in_features):
-        return grad.t().mm(x)
-    if in_features <= out_features:
-        return _primitive(x.t(), grad.t(), None, "none", [], "").t()
-    return _primitive(grad.t(), x.t(), None, "none", [], "")
-
-
-class _OneDnnLinear(torch.autograd.Function):
-    """x W^T + b through oneDNN, forward and input gradient (see the module docstring)."""
-
-    @staticmethod
-    def forward(ctx, x: Tensor, weight: Tensor, bias: Tensor | None) -> Tensor:
-        ctx.save_for_backward(x, weight)
-        ctx.has_bias = bias is not None
-        return _primitive(x, weight, bias, "none", [], "")
-
-    @staticmethod
-    def backward(ctx, grad: Tensor) -> tuple[Tensor | None, Tensor | None, Tensor | None]:
-        x, weight = ctx.saved_tensors
-        grad = grad.contiguous()
-        grad_x = grad_weight = grad_bias = None
-        if ctx.needs_input_grad[0]:  # grad @ W: a linear whose weight is W^T (a strided view)
-            grad_x = _primitive(grad, weight.t(), None, "none", [], "")
-        rows = grad.view(-1, grad.shape[-1])
-        if ctx.needs_input_grad[1]:
-            grad_weight = _weight_gradient(rows, x.reshape(-1, x.shape[-1]))
-        if ctx.has_bias and ctx.needs_input_grad[2]:
-            grad_bias = rows.sum(0)
-        return grad_x, grad_weight, grad_bias
 
 
 _PLAIN = (nn.Linear, nn.LayerNorm)
@@ -147,13 +90,10 @@ def linear(x: Tensor, layer: nn.Linear, activation: str = "none") -> Tensor:
 
 def affine(x: Tensor, weight: Tensor, bias: Tensor | None, activation: str = "none") -> Tensor:
     """activation(x W^T + b): x [..., in], weight [out, in], bias [out] or None -> [..., out]."""
-    if onednn_eligible(x, weight.shape[0]) and weight.dtype == torch.float32:
-        if not torch.is_grad_enabled():
-            attr, algorithm = _POST_OPS[activation]
-            return _primitive(x, weight, bias, attr, [], algorithm)
-        y = _OneDnnLinear.apply(x, weight, bias)
-    else:
-        y = F.linear(x, weight, bias)
+    if fused_active(x, weight.shape[0]) and weight.dtype == torch.float32:
+        attr, algorithm = _POST_OPS[activation]
+        return _primitive(x, weight, bias, attr, [], algorithm)
+    y = F.linear(x, weight, bias)
     if activation == "none":
         return y
     return ACTIVATIONS[activation](y)

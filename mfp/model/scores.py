@@ -92,8 +92,11 @@ class _PairGate(torch.autograd.Function):
         h = hidden.shape[-1]
         grad_weight = (logit.reshape(1, -1) @ hidden.reshape(-1, h)).view_as(weight)
         grad_bias = logit.sum().view(weight.shape[0])
-        grad_hidden = torch.ops.aten.threshold_backward(logit * weight.view(h), hidden, 0.0)
-        return grad_hidden.sum(2), grad_hidden.sum(1), grad_weight, grad_bias
+        # d hidden = logit w_h where unit h is active (ReLU'); w_h is the same for every pair, so
+        # it scales the sums instead of the [B, L_q, L_k, H] tensor, which is reused in place
+        active = hidden.gt_(0.0).mul_(logit)  # [B, L_q, L_k, H]: logit where the unit is on
+        w = weight.view(h)
+        return active.sum(2) * w, active.sum(1) * w, grad_weight, grad_bias
 
 
 def mix_scores(scores: Tensor, weight: Tensor) -> Tensor:

@@ -49,7 +49,7 @@ def runner_options(name: str, bench_cfg: dict) -> tuple[str, dict]:
 def main(args: argparse.Namespace) -> dict:
     import torch
 
-    from mfp.bench.backends import make_runner
+    from mfp.bench.backends import first_calls, make_runner
     from mfp.bench.scenes import make_batch, scenes_with_agents
     from mfp.bench.timing import time_runners
     from mfp.build import compose_config
@@ -67,6 +67,7 @@ def main(args: argparse.Namespace) -> dict:
                  "agents": int(cfg.bench.agents), "backends": {}, "ms": {}, "ratio": {}}
     runners = {}
     with tempfile.TemporaryDirectory() as tmp:
+        compiled = []  # torch.compile runners: each compiles per batch size, timed apart
         for name in ["eager", *(b for b in args.backends if b != "eager")]:
             backend, variant_cfg = runner_options(name, bench_cfg)
             out_dir = Path(tmp) / name.replace(":", "_")
@@ -74,14 +75,15 @@ def main(args: argparse.Namespace) -> dict:
             runners[f"model[{name}]"], facts = make_runner(net, backend, variant_cfg, scenes,
                                                            out_dir)
             out["backends"][name] = facts
+            if backend == "compile":
+                compiled.append(name)
         for size in args.batch_sizes:
             batch = make_batch(scenes, size)
-            for name, facts in out["backends"].items():  # torch.compile compiles per size
-                if name.partition(":")[0] == "compile":
-                    t0 = time.perf_counter()
-                    with torch.inference_mode():
-                        runners[f"model[{name}]"](batch)
-                    facts[f"compile_s[{size}]"] = round(time.perf_counter() - t0, 1)
+            for name in compiled:
+                entry: dict = {}
+                first_calls(runners, batch, entry, out["backends"][name],
+                            compiled=[(f"model[{name}]", "compile_s", "error")])
+                out["backends"][name][f"compile_s[{size}]"] = entry.get("compile_s")
             rounds = [time_runners(runners, batch, args.warmup, args.iters)
                       for _ in range(args.rounds)]
             for name in runners:

@@ -121,11 +121,12 @@ def error_text(err: BaseException) -> str:
     return f"{type(err).__name__}: {err}".splitlines()[0][:500]
 
 
-def first_calls(runners: dict[str, Runner], batch: SceneBatch, entry: dict, info: dict) -> None:
+def first_calls(runners: dict[str, Runner], batch: SceneBatch, entry: dict, info: dict,
+                compiled: Sequence[tuple[str, str, str]] = COMPILED) -> None:
     """Time each compiled runner's first call on `batch` into `entry`; one that fails is
     reported in `info` and dropped from `runners` (also for the later batch sizes), so the
-    other runners still time."""
-    for name, key, error_key in COMPILED:
+    other runners still time. `compiled`: (runner name, entry key, error key) per runner."""
+    for name, key, error_key in compiled:
         if name not in runners:
             continue
         t0 = time.perf_counter()

@@ -62,6 +62,7 @@ Speed (each is the same function, pinned by the tests and the frozen reference o
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from typing import NamedTuple
 
 import torch
@@ -74,7 +75,7 @@ from mfp.model.packed import PackedLinear
 from mfp.model.scores import mix_scores, pair_gate, softmax_lastdim
 
 __all__ = ["ATTENTION_MODES", "AttentionMask", "SelectiveAttention", "build_attention_mask",
-           "lower_triangle", "softmax_lastdim"]
+           "cached_constant", "lower_triangle", "softmax_lastdim"]
 
 ATTENTION_MODES: tuple[str, ...] = ("selective", "dense", "sparse", "weighted")
 
@@ -116,18 +117,30 @@ class AttentionMask(NamedTuple):
 _CONSTANTS: dict[tuple, Tensor] = {}
 
 
+def cached_constant(key: tuple, build: Callable[[], Tensor]) -> Tensor:
+    """`build()`, kept per `key` (include the device) and reused: masks and index tensors that
+    depend only on shapes. Built outside inference mode, so usable in and outside it. A
+    compiler, exporter or tracer gets a fresh build, so its graph holds the ops, not a guard
+    on a Python dict. Kept here rather than as buffers: weight averaging (EMA, SWA) averages
+    buffers too, and would truncate an averaged integer index (19 * 0.9 + 19 * 0.1 -> 18)."""
+    if torch.compiler.is_compiling() or torch.compiler.is_exporting() or torch.jit.is_tracing():
+        return build()
+    tensor = _CONSTANTS.get(key)
+    if tensor is None:
+        with torch.inference_mode(False):
+            tensor = build()
+        _CONSTANTS[key] = tensor
+    return tensor
+
+
 def lower_triangle(length: int, device: torch.device) -> Tensor:
     """[length, length] bool, True at [a, b] for b <= a; one tensor per length and device."""
-    if (not isinstance(length, int) or torch.compiler.is_compiling()
-            or torch.compiler.is_exporting() or torch.jit.is_tracing()):
+    def build() -> Tensor:
         return torch.ones(length, length, dtype=torch.bool, device=device).tril()
-    key = ("tril", length, device)
-    tril = _CONSTANTS.get(key)
-    if tril is None:
-        with torch.inference_mode(False):  # usable in and outside inference mode
-            tril = torch.ones(length, length, dtype=torch.bool, device=device).tril()
-        _CONSTANTS[key] = tril
-    return tril
+
+    if not isinstance(length, int):  # a symbolic length (torch.export): no cache key
+        return build()
+    return cached_constant(("tril", length, device), build)
 
 
 def build_attention_mask(key_valid: Tensor, causal: bool = False,

@@ -5,19 +5,20 @@ probability p and the others scaled by 1 / (1 - p), independently. PyTorch's CPU
 one random number per element (`bernoulli_`), ~8-10 ns an element on the 2-core AMD EPYC
 measured: in a training step at batch 64 its 32 calls (four per attention block: the attention
 map, the FFN's 4D-wide hidden tensor and both residual branches) take about a quarter of the
-step. Here
-each 64-bit draw of the same generator (`random_` on int64, 63 random bits) is cut into four
-15-bit uniforms, and an element is dropped when its uniform falls below round(p * 2^15): the
-drop probability is p rounded to a multiple of 2^-15 (0.1 -> 0.100006). The draws come from
-torch's default generator, so seeding (`seed_everything`) and activation checkpointing (which
-saves and restores the generator state) replay the same masks.
+step. Here each 64-bit draw of the same generator (`random_` on int64, 63 random bits) is cut
+into four 15-bit uniforms, and an element is dropped when its uniform falls below
+round(p * 2^15): the drop probability is p rounded to a multiple of 2^-15 (0.1 -> 0.100006).
+The draws come from torch's default generator, so seeding (`seed_everything`) and activation
+checkpointing (which saves and restores the generator state) replay the same masks.
 
-Autograd keeps the boolean mask (one byte per element, as `F.dropout` does) and the backward
-pass is the same masked scaling of the gradient. Off CPU, or while tracing, compiling or
-exporting, `F.dropout` runs (those paths fuse or own their random numbers).
+Autograd keeps the boolean mask (one byte per element; `F.dropout` on CPU keeps a float one)
+and the backward pass is the same masked scaling of the gradient. Off CPU, or while tracing,
+compiling or exporting, `F.dropout` runs (those paths fuse or own their random numbers).
 """
 
 from __future__ import annotations
+
+import math
 
 import torch
 import torch.nn.functional as F
@@ -30,9 +31,7 @@ _LEVELS = 1 << _BITS
 def keep_mask(shape: torch.Size | tuple[int, ...], p: float, device: torch.device) -> Tensor:
     """[*shape] bool, True where an element is kept (dropped with probability
     round(p * 2^15) / 2^15)."""
-    n = 1
-    for size in shape:
-        n *= size
+    n = math.prod(shape)
     words = torch.empty((n + 3) // 4, dtype=torch.int64, device=device).random_()
     uniforms = words.view(torch.int16)[:n]  # four 16-bit slices per word, the top bit of
     # the highest slice always 0: keep 15 bits of each
@@ -71,9 +70,7 @@ def dropout(x: Tensor, p: float, training: bool = True) -> Tensor:
         return x
     if p == 1.0 or not _fast_path(x):
         return F.dropout(x, p, training)
-    if torch.is_grad_enabled() and x.requires_grad:
-        return _Dropout.apply(x, p)
-    return x * _factor(keep_mask(x.shape, p, x.device), 1.0 / (1.0 - p), x.dtype)
+    return _Dropout.apply(x, p)  # without autograd recording, just its forward
 
 
 class Dropout(nn.Dropout):

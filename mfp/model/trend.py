@@ -24,6 +24,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
+from mfp.model.attention import cached_constant
 from mfp.model.layers import MLP
 
 
@@ -39,31 +40,28 @@ class TrendPatcher(nn.Module):
         self.num_patches = (seq_len + self.pad - patch_len) // stride + 1
         self.seq_len = seq_len
         self.mlp = MLP(patch_len * channels, dim, dim)
-        # one index tensor per device; not a buffer: weight averaging (EMA, SWA) averages
-        # buffers too, and an averaged integer index is truncated (19 * 0.99 + 19 * 0.01 -> 18)
-        self._steps: dict[torch.device, Tensor] = {}
 
     def window_steps(self, device: torch.device) -> Tensor:
         """[N_p * P] int64: the step read at each position of each window; positions past the
-        last step (the end padding) read the last step."""
-        steps = self._steps.get(device)
-        if steps is None or torch.compiler.is_compiling() or torch.compiler.is_exporting():
-            with torch.inference_mode(False):  # usable in and outside inference mode
-                starts = torch.arange(self.num_patches, device=device) * self.stride
-                steps = (starts[:, None] + torch.arange(self.patch_len, device=device)).clamp(
-                    max=self.seq_len - 1).flatten()
-            if not (torch.compiler.is_compiling() or torch.compiler.is_exporting()):
-                self._steps[device] = steps
-        return steps
+        last step (the end padding) read the last step. One tensor per shape and device
+        (`cached_constant`, not a buffer)."""
+        def build() -> Tensor:
+            starts = torch.arange(self.num_patches, device=device) * self.stride
+            steps = starts[:, None] + torch.arange(self.patch_len, device=device)
+            return steps.clamp(max=self.seq_len - 1).flatten()
 
-    def _windows(self, x: Tensor) -> Tensor:
+        key = ("windows", self.num_patches, self.patch_len, self.stride, self.seq_len, device)
+        return cached_constant(key, build)
+
+    def _windows(self, x: Tensor, steps: Tensor) -> Tensor:
         """[B', T_h, ...] -> [B', N_p, P, ...] with end replication padding."""
-        windows = x.index_select(1, self.window_steps(x.device))  # [B', N_p * P, ...]
+        windows = x.index_select(1, steps)  # [B', N_p * P, ...]
         return windows.view(x.shape[0], self.num_patches, self.patch_len, *x.shape[2:])
 
     def patches(self, e: Tensor, valid: Tensor) -> tuple[Tensor, Tensor]:
         """Raw windows [B', N_p, P, C] and their validity [B', N_p]."""
-        return self._windows(e), self._windows(valid).any(dim=2)
+        steps = self.window_steps(e.device)
+        return self._windows(e, steps), self._windows(valid, steps).any(dim=2)
 
     def forward(self, e: Tensor, valid: Tensor) -> tuple[Tensor, Tensor]:
         windows, patch_valid = self.patches(e, valid)

@@ -12,6 +12,7 @@ source:
   radius: 50.0               # neighbours: observed at the current step within this many metres
   max_neighbors: 64          # ... nearest first, at most this many (the AV counts, type "ego")
   min_target_hist: 20        # the AGENT must be observed at this many of the 20 history steps
+  heading_min_dist: 0.5      # frame heading: displacement from the latest step at least this far (m; mfp/data/frames.py)
   files_per_unit: 64         # CSVs per preprocessing work unit
   on_error: raise            # raise | skip (skipped files are logged and listed under skip_report_dir)
   max_skip_fraction: 0.05    # on_error=skip: fail when more than this share of a split's files is bad

@@ -15,6 +15,7 @@ source:
   radius: 50.0
   max_neighbors: 64
   min_target_hist: 20
+  heading_min_dist: 0.5      # frame heading from the latest step at least this far (m); the av1_real recipe uses 2.0
   files_per_unit: 64
   on_error: raise
   max_skip_fraction: 0.05

@@ -9,8 +9,9 @@ Heading is estimated from the target's own observed positions, since map-free da
 no reliable yaw (Argoverse 1 has none at all). "Last observed displacement" alone is fragile: a
 stopped car jitters by centimetres and its last displacement points anywhere. We therefore take
 the displacement from the most recent earlier observed step that lies at least `min_dist` away
-from the current position; a target that never moved that far keeps the fallback heading
-(0 unless the data set supplies one).
+from the current position; a target that moved less than that but at least 0.5 m (one starting
+from rest) takes the displacement from its farthest observed step, and one that never moved
+0.5 m keeps the fallback heading (0 unless the data set supplies one).
 
 Everything runs in float64 so a round trip is exact to well below 1e-5 m at city-scale
 coordinates (Argoverse x, y are up to ~5e3 m; float32 alone would lose millimetres).
@@ -20,6 +21,9 @@ from __future__ import annotations
 
 import numpy as np
 import torch
+
+JITTER_M = 0.5
+"""Displacements shorter than this (m) are measurement jitter, never a heading."""
 
 
 def rotation_matrix(theta: np.ndarray | float) -> np.ndarray:
@@ -41,22 +45,27 @@ def estimate_heading(
         xy: [T, 2] positions, right-aligned (last row = current time).
         mask: [T] observed steps; default all observed.
         min_dist: an earlier step counts only if it lies at least this far (m) from the current
-            position, so measurement jitter of a stationary agent cannot set the heading.
-        fallback: returned when no observed step is far enough (a stationary target).
+            position, so measurement jitter cannot set the heading. A longer baseline averages
+            out more of the position noise (on real Argoverse 1 tracks, 2 m against 0.5 m halves
+            the angle between the frame's axis and the recent velocity).
+        fallback: returned when no observed step is at least `JITTER_M` (0.5 m, or `min_dist`
+            if smaller) away (a stationary target). An agent that moved that far but never
+            `min_dist` (one starting from rest) takes the displacement from its farthest step;
+            `min_dist=inf` always gives the fallback.
     """
     xy = np.asarray(xy, dtype=np.float64)
     if mask is None:
         mask = np.ones(len(xy), dtype=bool)
     observed = np.flatnonzero(mask)
-    if observed.size == 0:
+    if observed.size < 2:
         return float(fallback)
-    current = xy[observed[-1]]
-    disp = current - xy[observed[:-1]]  # from each earlier observed step to now
-    far = np.hypot(disp[:, 0], disp[:, 1]) >= min_dist
-    if not far.any():
+    disp = xy[observed[-1]] - xy[observed[:-1]]  # from each earlier observed step to now
+    dist = np.hypot(disp[:, 0], disp[:, 1])
+    far = np.flatnonzero(dist >= min_dist)
+    step = far[-1] if far.size else int(np.argmax(dist))  # the most recent far one, or the farthest
+    if dist[step] < min(min_dist, JITTER_M) or not np.isfinite(min_dist):
         return float(fallback)
-    d = disp[np.flatnonzero(far)[-1]]  # the most recent step far enough away
-    return float(np.arctan2(d[1], d[0]))
+    return float(np.arctan2(disp[step, 1], disp[step, 0]))
 
 
 def to_target_frame(points: np.ndarray, origin: np.ndarray, heading: float) -> np.ndarray:

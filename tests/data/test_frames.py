@@ -8,7 +8,7 @@ from mfp.data.frames import (
     to_global_frame_batch,
     to_target_frame,
 )
-from mfp.data.tracks import estimate_headings, scenes_from_tracks
+from mfp.data.tracks import estimate_headings, heading_fingerprint, scenes_from_tracks
 
 
 def test_round_trip_is_exact_at_city_scale():
@@ -53,6 +53,55 @@ def test_vectorised_heading_matches_scalar():
     vec = estimate_headings(xy, mask)
     ref = [estimate_heading(xy[i], mask[i]) for i in range(50)]
     assert np.allclose(vec, ref)
+
+
+@pytest.mark.parametrize("min_dist", [0.5, 2.0, 5.0])
+def test_vectorised_heading_matches_scalar_for_every_rule(min_dist):
+    """Short, slow and stationary tracks, so every branch of the rule is taken."""
+    rng = np.random.default_rng(4)
+    speed = rng.choice([0.0, 0.02, 0.2, 1.0, 3.0], (60, 1, 1))
+    xy = np.cumsum(speed * rng.normal(0.5, 1.0, (60, 20, 2)), axis=1)
+    mask = rng.random((60, 20)) > 0.3
+    mask[:, -1] = True
+    vec = estimate_headings(xy, mask, min_dist=min_dist, fallback=-7.0)
+    ref = [estimate_heading(xy[i], mask[i], min_dist=min_dist, fallback=-7.0) for i in range(60)]
+    assert np.allclose(vec, ref)
+    assert (vec == -7.0).any() and (vec != -7.0).any()
+
+
+def test_a_longer_baseline_ignores_position_noise():
+    """A straight track with 10 cm noise: the heading over 2 m is closer to the true one than the
+    heading over the last 0.5 m."""
+    rng = np.random.default_rng(5)
+    t = np.arange(20) * 0.1
+    errors = {0.5: [], 2.0: []}
+    for _ in range(200):
+        xy = np.stack([8 * t, np.zeros(20)], -1) + 0.1 * rng.standard_normal((20, 2))
+        for min_dist, err in errors.items():
+            err.append(abs(estimate_heading(xy, min_dist=min_dist)))
+    assert np.mean(errors[2.0]) < 0.5 * np.mean(errors[0.5])
+
+
+def test_an_agent_starting_from_rest_takes_its_farthest_step():
+    """It moved 1.2 m to the north-west, never the 2 m the rule asks for: the heading is that
+    motion, not the fallback; below 0.5 m it is jitter and the fallback stays."""
+    xy = np.zeros((20, 2))
+    xy[-6:] = np.linspace(0.0, 1.2, 6)[:, None] * np.array([-1.0, 1.0]) / np.sqrt(2)
+    assert estimate_heading(xy, min_dist=2.0, fallback=9.0) == pytest.approx(3 * np.pi / 4)
+    assert estimate_headings(xy[None], np.ones((1, 20), bool), min_dist=2.0,
+                             fallback=9.0)[0] == pytest.approx(3 * np.pi / 4)
+    assert estimate_heading(0.3 * xy, min_dist=2.0, fallback=9.0) == 9.0
+    # headings from annotations (min_dist = inf) never come from motion
+    assert estimate_heading(10 * xy, min_dist=np.inf, fallback=9.0) == 9.0
+    assert estimate_headings(10 * xy[None], np.ones((1, 20), bool), min_dist=np.inf,
+                             fallback=9.0)[0] == 9.0
+
+
+def test_the_cache_key_changes_only_for_rules_that_changed():
+    assert heading_fingerprint(0.5) == {"heading_min_dist": 0.5}
+    assert heading_fingerprint(0.2) == {"heading_min_dist": 0.2}
+    assert heading_fingerprint(float("inf")) == {"heading_min_dist": float("inf")}
+    assert heading_fingerprint(2.0) != {"heading_min_dist": 2.0}
 
 
 def test_relative_geometry_is_rotation_invariant():

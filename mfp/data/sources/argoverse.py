@@ -48,7 +48,7 @@ from mfp.data.sources._inputs import (
 )
 from mfp.data.sources.av1_csv import Av1Sequence, fix_for, pyarrow_csv, read_sequence
 from mfp.data.sources.base import SceneSource, Timing, file_list_fingerprint
-from mfp.data.tracks import scenes_from_tracks
+from mfp.data.tracks import heading_fingerprint, scenes_from_tracks
 
 OFFICIAL_SPLITS = {"train": "train/data", "val": "val/data", "test": "test_obs/data"}
 SPLITS_DIR = Path(__file__).with_name("splits")
@@ -256,7 +256,7 @@ class ArgoverseSource(SkipReporting, SceneSource):
             "source": self.name, "reader_version": READER_VERSION, "split": split,
             "labeled": self.has_future(split), "radius": self.radius,
             "max_neighbors": self.max_neighbors, "min_target_hist": self.min_target_hist,
-            "heading_min_dist": self.heading_min_dist, "on_error": self.on_error,
+            **heading_fingerprint(self.heading_min_dist), "on_error": self.on_error,
             "files_per_unit": self.files_per_unit,
             "timing": [self.timing.dt, self.timing.t_hist, self.timing.t_fut],
             "files": file_list_fingerprint(self.split_files(split), self._root()),

@@ -35,7 +35,7 @@ from mfp.data.sources._inputs import (
     select_neighbours,
 )
 from mfp.data.sources.base import SceneSource, Timing, file_list_fingerprint
-from mfp.data.tracks import scenes_from_tracks
+from mfp.data.tracks import heading_fingerprint, scenes_from_tracks
 
 COLUMNS = ("track_id", "object_type", "timestep", "position_x", "position_y", "heading",
            "scenario_id", "focal_track_id")
@@ -235,7 +235,7 @@ class Av2Source(SkipReporting, SceneSource):
         return {
             "source": self.name, "reader_version": READER_VERSION, "split": split,
             "labeled": self.has_future(split), "radius": self.radius,
-            "max_neighbors": self.max_neighbors, "heading_min_dist": self.heading_min_dist,
+            "max_neighbors": self.max_neighbors, **heading_fingerprint(self.heading_min_dist),
             "on_error": self.on_error, "files_per_unit": self.files_per_unit,
             "timing": [self.timing.dt, self.timing.t_hist, self.timing.t_fut],
             "files": file_list_fingerprint(self.split_files(split), self.input_root()),

@@ -36,7 +36,7 @@ from mfp.data.sources._inputs import (
     check_skip_fraction,
 )
 from mfp.data.sources.base import SceneSource, Timing, file_list_fingerprint
-from mfp.data.tracks import scenes_from_tracks
+from mfp.data.tracks import heading_fingerprint, scenes_from_tracks
 
 FOLDS = ("eth", "hotel", "univ", "zara1", "zara2")
 SPLITS = ("train", "val", "test")
@@ -216,7 +216,7 @@ class EthUcySource(SkipReporting, SceneSource):
         return {
             "source": self.name, "reader_version": READER_VERSION, "split": split, "fold": self.fold,
             "min_ped": self.min_ped, "radius": self.radius, "max_neighbors": self.max_neighbors,
-            "heading_min_dist": self.heading_min_dist, "windows_per_unit": self.windows_per_unit,
+            **heading_fingerprint(self.heading_min_dist), "windows_per_unit": self.windows_per_unit,
             "on_error": self.on_error, "timing": [self.timing.dt, self.timing.t_hist, self.timing.t_fut],
             "files": file_list_fingerprint(self.split_files(split), self.input_root()),
         }

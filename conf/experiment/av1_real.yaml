@@ -4,8 +4,10 @@
 # numbers, which train on about 206,000 sequences.
 #   python -m mfp.run +experiment=av1_real          (data.root defaults to the shared archive)
 #
-# The recipe (measured in experiments/RESULTS.md): batches of 16 and a peak learning rate of
-# 1e-3 reached after a 20 % warm-up, no gradient clipping, 24 epochs (3,900 steps). The default
+# The recipe (measured in experiments/RESULTS.md): the frame's heading from the target's last
+# 2 m of motion (the reader's default, 0.5 m, is one or two 10 Hz steps, whose position noise
+# tilts the frame by ~0.06 rad on average), batches of 16 and a peak learning rate of 1e-3
+# reached after a 20 % warm-up, no gradient clipping, 24 epochs (3,900 steps). The default
 # 2e-3 makes the network input-independent on this data within the first ~40 steps: every scene
 # then gets the same six offsets from the constant-velocity anchor and the same scores
 # (`val/score_spread` ~1e-4; the run warns), and minFDE_6 stalls near 3.2 m. At 5e-4 with the
@@ -20,6 +22,8 @@ defaults:
 data:
   root: ${oc.env:MFP_AV1_REAL,../shared/data/argoverse1_dev/argoverse1_dev.tar.xz}
   batch_size: 16
+  source:
+    heading_min_dist: 2.0
 model:
   lr: 1.0e-3
   warmup_ratio: 0.2

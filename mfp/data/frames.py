@@ -39,33 +39,65 @@ def estimate_heading(
     min_dist: float = 0.5,
     fallback: float = 0.0,
 ) -> float:
-    """Heading (radians) of one agent at its last observed step.
+    """Heading (radians) of one agent at its last observed step (`estimate_headings` for one).
 
     Args:
         xy: [T, 2] positions, right-aligned (last row = current time).
         mask: [T] observed steps; default all observed.
-        min_dist: an earlier step counts only if it lies at least this far (m) from the current
-            position, so measurement jitter cannot set the heading. A longer baseline averages
-            out more of the position noise (on real Argoverse 1 tracks, 2 m against 0.5 m halves
-            the angle between the frame's axis and the recent velocity).
-        fallback: returned when no observed step is at least `JITTER_M` (0.5 m, or `min_dist`
-            if smaller) away (a stationary target). An agent that moved that far but never
-            `min_dist` (one starting from rest) takes the displacement from its farthest step;
-            `min_dist=inf` always gives the fallback.
+        min_dist, fallback: as in `estimate_headings`.
     """
     xy = np.asarray(xy, dtype=np.float64)
-    if mask is None:
-        mask = np.ones(len(xy), dtype=bool)
+    mask = np.ones(len(xy), dtype=bool) if mask is None else np.asarray(mask, dtype=bool)
     observed = np.flatnonzero(mask)
-    if observed.size < 2:
+    if observed.size == 0:
         return float(fallback)
-    disp = xy[observed[-1]] - xy[observed[:-1]]  # from each earlier observed step to now
-    dist = np.hypot(disp[:, 0], disp[:, 1])
-    far = np.flatnonzero(dist >= min_dist)
-    step = far[-1] if far.size else int(np.argmax(dist))  # the most recent far one, or the farthest
-    if dist[step] < min(min_dist, JITTER_M) or not np.isfinite(min_dist):
-        return float(fallback)
-    return float(np.arctan2(disp[step, 1], disp[step, 0]))
+    now = observed[-1] + 1  # the last observed step is the current one
+    return float(estimate_headings(xy[None, :now], mask[None, :now], min_dist, fallback)[0])
+
+
+def estimate_headings(xy: np.ndarray, mask: np.ndarray, min_dist: float = 0.5,
+                      fallback: np.ndarray | float = 0.0) -> np.ndarray:
+    """Headings (radians) of S agents at their current step (the last row).
+
+    Args:
+        xy: [S, T, 2] histories (global frame), right-aligned.
+        mask: [S, T] observed steps; the last step must be observed.
+        min_dist: the heading is the displacement from the most recent earlier observed step at
+            least this far (m) from the current position, so measurement jitter cannot set it.
+            A longer baseline averages out more of the position noise (on real Argoverse 1
+            tracks, 2 m against 0.5 m halves the angle between the frame's axis and the recent
+            velocity). `inf`: headings come from annotations, every agent gets `fallback`.
+        fallback: [S] or scalar heading for agents that never moved `JITTER_M` (or `min_dist`,
+            if smaller) away; one that moved that far but never `min_dist` (starting from rest)
+            takes the displacement from its farthest observed step.
+    Returns: [S] float64 headings.
+    """
+    xy = np.asarray(xy, np.float64)
+    fallback = np.broadcast_to(np.asarray(fallback, np.float64), xy.shape[:1])
+    if np.isinf(min_dist):
+        return fallback.copy()
+    disp = xy[:, -1:, :] - xy  # [S, T, 2], from step t to the current step
+    dist = np.where(mask, np.hypot(disp[..., 0], disp[..., 1]), -1.0)
+    dist[:, -1] = -1.0
+    far = dist >= min_dist
+    t, rows = xy.shape[1], np.arange(len(xy))
+    # index of the most recent far step (search the reversed axis), else of the farthest one
+    step = np.where(far.any(axis=1), t - 1 - np.argmax(far[:, ::-1], axis=1),
+                    np.argmax(dist, axis=1))
+    d = disp[rows, step]
+    moved = dist[rows, step] >= min(min_dist, JITTER_M)
+    return np.where(moved, np.arctan2(d[:, 1], d[:, 0]), fallback)
+
+
+def heading_fingerprint(min_dist: float) -> dict:
+    """The heading rule's part of a cache fingerprint. Rules with `min_dist` above `JITTER_M`
+    (and finite) take an agent starting from rest from its farthest step, which caches built
+    before that rule did not: they get their own key. At or below it the headings never changed,
+    so those caches stay valid."""
+    rule = {"heading_min_dist": min_dist}
+    if JITTER_M < min_dist < float("inf"):
+        rule["heading_from_rest"] = "farthest_step"
+    return rule
 
 
 def to_target_frame(points: np.ndarray, origin: np.ndarray, heading: float) -> np.ndarray:

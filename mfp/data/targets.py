@@ -44,7 +44,8 @@ import numpy as np
 import torch
 
 from mfp.data.batch import AGENT_TYPES, SceneBatch
-from mfp.data.tracks import estimate_headings, heading_change_maneuvers
+from mfp.data.frames import estimate_headings
+from mfp.data.tracks import heading_change_maneuvers
 
 MOTION_HEADING_MIN_DIST = 0.5
 """Heading rule (m) for sources whose reader reads the yaw from annotations."""
@@ -70,7 +71,7 @@ class TargetExpansion:
         max_per_scene: at most this many extra targets per scene, a uniform random subset (None: all).
         radius, max_neighbors: neighbour rule around the new target (None: no limit); the data
             module sets them, and heading_min_dist, to its source's (`follow`).
-        heading_min_dist: the heading rule (m) of `mfp.data.frames.estimate_heading`.
+        heading_min_dist: the heading rule (m) of `mfp.data.frames.estimate_headings`.
         agent_types: names from AGENT_TYPES that may become targets (None: every type).
         min_travel: metres from the current to the last future position an agent needs (None:
             no rule), so stationary neighbours stay neighbours only.

@@ -12,49 +12,7 @@ from __future__ import annotations
 import numpy as np
 
 from mfp.data.batch import MANEUVERS, Scene
-from mfp.data.frames import JITTER_M
-
-
-def estimate_headings(xy: np.ndarray, mask: np.ndarray, min_dist: float = 0.5,
-                      fallback: np.ndarray | float = 0.0) -> np.ndarray:
-    """Vectorised `frames.estimate_heading` for S targets.
-
-    Args:
-        xy: [S, T, 2] target histories (global frame), right-aligned.
-        mask: [S, T] observed steps; the last step must be observed.
-        min_dist: the heading comes from the most recent observed step at least this far away.
-        fallback: [S] or scalar heading for targets that never moved `JITTER_M` (or `min_dist`,
-            if smaller) away; a target that moved that far but never `min_dist` takes the
-            displacement from its farthest observed step (an agent starting from rest).
-            `min_dist=inf` always gives the fallback (headings from annotations).
-    Returns: [S] float64 headings.
-    """
-    xy = np.asarray(xy, np.float64)
-    disp = xy[:, -1:, :] - xy  # [S, T, 2], from step t to the current step
-    dist = np.where(mask, np.hypot(disp[..., 0], disp[..., 1]), -1.0)
-    dist[:, -1] = -1.0
-    far = dist >= min_dist
-    t, rows = xy.shape[1], np.arange(len(xy))
-    # index of the most recent far step: search the reversed axis
-    last_far = t - 1 - np.argmax(far[:, ::-1], axis=1)
-    farthest = np.argmax(dist, axis=1)
-    step = np.where(far.any(axis=1), last_far, farthest)
-    d = disp[rows, step]
-    heading = np.arctan2(d[:, 1], d[:, 0])
-    # min_dist = inf (headings from annotations, nuScenes) never takes one from motion
-    moved = (dist[rows, step] >= min(min_dist, JITTER_M)) & np.isfinite(min_dist)
-    return np.where(moved, heading, np.broadcast_to(np.asarray(fallback, np.float64), heading.shape))
-
-
-def heading_fingerprint(min_dist: float) -> dict:
-    """The heading rule's part of a cache fingerprint. Rules with `min_dist` above `JITTER_M`
-    (and finite) take an agent starting from rest from its farthest step, which caches built
-    before that rule did not: they get their own key. At or below it the headings never changed,
-    so those caches stay valid."""
-    rule = {"heading_min_dist": min_dist}
-    if JITTER_M < min_dist < float("inf"):
-        rule["heading_from_rest"] = "farthest_step"
-    return rule
+from mfp.data.frames import estimate_headings
 
 
 def finite_difference_velocity(xy: np.ndarray, mask: np.ndarray, dt: float) -> np.ndarray:

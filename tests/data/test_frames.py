@@ -3,12 +3,14 @@ import pytest
 
 from mfp.data.frames import (
     estimate_heading,
+    estimate_headings,
+    heading_fingerprint,
     rotate_vectors,
     to_global_frame,
     to_global_frame_batch,
     to_target_frame,
 )
-from mfp.data.tracks import estimate_headings, heading_fingerprint, scenes_from_tracks
+from mfp.data.tracks import scenes_from_tracks
 
 
 def test_round_trip_is_exact_at_city_scale():

@@ -35,6 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from mfp.data.batch import Scene
+from mfp.data.frames import heading_fingerprint
 from mfp.data.sources._inputs import (
     InputError,
     SkipReporting,
@@ -48,7 +49,7 @@ from mfp.data.sources._inputs import (
 )
 from mfp.data.sources.av1_csv import Av1Sequence, fix_for, pyarrow_csv, read_sequence
 from mfp.data.sources.base import SceneSource, Timing, file_list_fingerprint
-from mfp.data.tracks import heading_fingerprint, scenes_from_tracks
+from mfp.data.tracks import scenes_from_tracks
 
 OFFICIAL_SPLITS = {"train": "train/data", "val": "val/data", "test": "test_obs/data"}
 SPLITS_DIR = Path(__file__).with_name("splits")

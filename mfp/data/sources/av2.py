@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from mfp.data.batch import AGENT_TYPES, Scene
+from mfp.data.frames import heading_fingerprint
 from mfp.data.sources._inputs import (
     InputError,
     SkipReporting,
@@ -35,7 +36,7 @@ from mfp.data.sources._inputs import (
     select_neighbours,
 )
 from mfp.data.sources.base import SceneSource, Timing, file_list_fingerprint
-from mfp.data.tracks import heading_fingerprint, scenes_from_tracks
+from mfp.data.tracks import scenes_from_tracks
 
 COLUMNS = ("track_id", "object_type", "timestep", "position_x", "position_y", "heading",
            "scenario_id", "focal_track_id")

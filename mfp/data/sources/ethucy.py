@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from mfp.data.batch import AGENT_TYPES, Scene
+from mfp.data.frames import heading_fingerprint
 from mfp.data.sources._inputs import (
     InputError,
     SkipReporting,
@@ -36,7 +37,7 @@ from mfp.data.sources._inputs import (
     check_skip_fraction,
 )
 from mfp.data.sources.base import SceneSource, Timing, file_list_fingerprint
-from mfp.data.tracks import heading_fingerprint, scenes_from_tracks
+from mfp.data.tracks import scenes_from_tracks
 
 FOLDS = ("eth", "hotel", "univ", "zara1", "zara2")
 SPLITS = ("train", "val", "test")

@@ -6,7 +6,7 @@ Usage: python benchmarks/frame_alignment.py [HYDRA OVERRIDES ...] [--split val] 
 
 The frame's +x axis is the target's heading, estimated from its own positions (Argoverse 1 has
 no yaw): the displacement from the latest observed step at least `heading_min_dist` metres away
-(`mfp.data.frames.estimate_heading`). Over a short baseline the position noise of real tracks
+(`mfp.data.frames.estimate_headings`). Over a short baseline the position noise of real tracks
 tilts that axis; the network then sees, and must predict, futures rotated by the tilt. For the
 moving targets of the split (mean speed over the last 5 observed steps above `--min-speed` m/s)
 this prints, in the frame, the angle of that recent velocity (0 for a frame along the motion),

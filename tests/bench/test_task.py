@@ -38,10 +38,11 @@ def tiny_run(cache: Path) -> list[str]:
 
 def test_compared_overlays_are_this_runs_network_with_their_changes(bench_run,
                                                                     tmp_path) -> None:
-    bench, record = bench_run("bench.compare=[attention_dense,baseline_cv]",
+    bench, record = bench_run("bench.compare=[attention_dense,baseline_cv,peer_crat_pred]",
                               "+bench.variants={wide: {hidden: 32}}")
-    assert set(bench["batches"]["2"]["timings"]) == {"model[eager]", "attention_dense[eager]",
-                                                     "baseline_cv[eager]", "wide[eager]"}
+    assert set(bench["batches"]["2"]["timings"]) == {
+        "model[eager]", "attention_dense[eager]", "baseline_cv[eager]", "peer_crat_pred[eager]",
+        "wide[eager]"}
     # attention_dense on top of this run's tiny network: what Hydra composes for the overlay
     # with the same overrides (not the overlay's full-size defaults)
     dense_cfg = compose_config([*tiny_run(tmp_path), "+experiment=attention_dense"])
@@ -50,6 +51,8 @@ def test_compared_overlays_are_this_runs_network_with_their_changes(bench_run,
     assert params["attention_dense"] == sum(p.numel() for p in want.parameters())
     assert params["attention_dense"] != params["model"]  # no selective gate
     assert params["baseline_cv"] == 0  # a network class of its own
+    assert params["peer_crat_pred"] == 514_920  # the peer at its published size (515K)
+    assert "peer_crat_pred[eager]" in bench["batches"]["2"]["ratio_to_model_eager"]
     assert params["wide"] > params["model"]
     assert not {"compare", "variants", "scenes"} & set(bench["config"])
     assert record["task"] == "bench" and record["status"] == "ok"

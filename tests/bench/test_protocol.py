@@ -49,9 +49,12 @@ def test_bench_writes_well_formed_json(small_net, bench_cfg, scenes, tmp_path) -
         assert entry["ratio_to_model_eager"]["model[eager]"] == 1.0
         ops = entry["operator_calls"]
         assert set(ops) == eager and ops["model[eager]"]["top_level"] > 0
-        # autocast casts inside the operators it wraps; the dense variant has no selective gate
+        # autocast casts inside the operators it wraps (and keeps the composed score map);
+        # the count tells the attention modes apart, and the baseline's few ops from both
         assert ops["model[eager-bf16]"]["nested"] > ops["model[eager]"]["nested"]
-        assert ops["dense[eager]"]["top_level"] < ops["model[eager]"]["top_level"]
+        assert ops["dense[eager]"]["top_level"] != ops["model[eager]"]["top_level"]
+        assert ops["cv[eager]"]["top_level"] < min(ops["dense[eager]"]["top_level"],
+                                                   ops["model[eager]"]["top_level"])
     assert on_disk["batches"]["4"]["forward_gflops"]["model"] > \
         on_disk["batches"]["1"]["forward_gflops"]["model"]
     assert {"fp32", "bf16"} <= set(on_disk["bf16"]) and on_disk["bf16"]["scenes"] > 0

@@ -17,7 +17,7 @@ import pytest
 import torch
 
 from mfp.data.batch import SceneBatch
-from mfp.model import MFPNet, fused
+from mfp.model import MFPNet, fused, native
 
 REFERENCE = torch.load(Path(__file__).with_name("reference_outputs.pt"), weights_only=True)
 
@@ -38,14 +38,19 @@ def _batch(inputs: dict) -> SceneBatch:
 
 
 @pytest.mark.parametrize("name", sorted(REFERENCE))
-@pytest.mark.parametrize("grad_mode", ["inference", "no_grad", "inference-fused"])
+@pytest.mark.parametrize("grad_mode", ["inference", "no_grad", "inference-fused",
+                                       "inference-composed"])
 def test_outputs_match_frozen_reference(name: str, grad_mode: str, monkeypatch) -> None:
     """`inference-fused` lowers the size threshold of mfp.model.fused so every Linear of the
-    small reference batch takes the oneDNN path (at real sizes only the large ones do)."""
+    small reference batch takes the oneDNN path (at real sizes only the large ones do);
+    `inference-composed` turns the fused score-map kernel (mfp.model.native) off, which the
+    other inference cases use where it builds."""
     if grad_mode == "inference-fused":
         if not fused._ONEDNN:
             pytest.skip("this torch build has no oneDNN linear primitive")
         monkeypatch.setattr(fused, "FUSED_MIN_WORK", 1)
+    if grad_mode == "inference-composed":
+        monkeypatch.setattr(native, "_enabled", False)
     case = REFERENCE[name]
     net = MFPNet(**case["kwargs"])
     net.load_state_dict(_state_dict(case), strict=True)  # names and shapes unchanged

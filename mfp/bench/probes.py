@@ -28,18 +28,22 @@ from mfp.data.batch import Scene, SceneBatch, collate_scenes
 from mfp.losses import TrajectoryLoss
 from mfp.metrics.functional import min_ade, min_fde
 from mfp.model.fused import set_fused
+from mfp.model.native import set_native
 
 
 def forward_flops(net: nn.Module, batch: SceneBatch) -> int:
-    """Matmul / attention FLOPs of one forward. Counted on the plain Linear path: the flop
-    counter knows aten ops only, not the fused oneDNN call (the same matmuls, mfp.model.fused)."""
+    """Matmul / attention FLOPs of one forward. Counted on the plain Linear path and the
+    composed score map: the flop counter knows aten ops only, not the fused oneDNN call
+    (mfp.model.fused) or the fused attention kernel (mfp.model.native), which compute the same
+    matmuls."""
     counter = FlopCounterMode(display=False)
-    previous = set_fused(False)
+    previous, previous_native = set_fused(False), set_native(False)
     try:
         with torch.inference_mode(), counter:
             net(batch)
     finally:
         set_fused(previous)
+        set_native(previous_native)
     return int(counter.get_total_flops())
 
 

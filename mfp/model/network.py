@@ -65,6 +65,7 @@ from torch import Tensor, nn
 from torch.utils.checkpoint import checkpoint
 
 from mfp.data.batch import SceneBatch
+from mfp.model import native
 from mfp.model.attention import ATTENTION_MODES, build_attention_mask
 from mfp.model.baselines import recent_velocity
 from mfp.model.decoder import MultimodalHead
@@ -191,8 +192,11 @@ class MFPNet(nn.Module):
         nodes = nodes.view(b, a, -1)
         nodes = nodes + self.type_embed(batch.agent_type)
         nodes.select(1, 0).add_(self.target_embed)  # the target flag (agent 0 only)
-        # one padding mask for both spatial stacks (same keys, same heads)
-        mask = build_attention_mask(agent_mask, heads=self.heads)
+        # one padding mask for both spatial stacks (same keys, same heads); every query row has
+        # a key, the target (agent 0 of every scene is real), so no row needs zeroing; the
+        # per-head copy only where the composed score map will read it
+        mask = build_attention_mask(agent_mask, nonempty=True,
+                                    heads=None if native.active(nodes) else self.heads)
         nodes = self.social(nodes, agent_mask, mask)
         out = self.head(self.modes(nodes, agent_mask, anchor=nodes[:, 0], mask=mask))
         if self.cv_anchor:

@@ -39,6 +39,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from mfp.model import native
 from mfp.model.attention import AttentionMask, build_attention_mask
 from mfp.model.layers import MLP, AttentionBlock, layer_norm
 from mfp.model.trend import TrendPatcher
@@ -79,13 +80,14 @@ class TemporalBranch(nn.Module):
         x = torch.cat([tokens + self.pos, self.summary.expand(n, 1, -1)], dim=1)
         return x, F.pad(valid, (0, 1), value=True)  # the summary key is always valid
 
-    def _mask(self, key_valid: Tensor, zero_empty: bool) -> AttentionMask:
-        return build_attention_mask(key_valid, causal=True, zero_empty=zero_empty,
-                                    heads=self.mask_heads)
+    def _mask(self, key_valid: Tensor, zero_empty: bool, tokens: Tensor) -> AttentionMask:
+        # the per-head copy only where the composed score map will read it
+        heads = None if native.active(tokens) else self.mask_heads
+        return build_attention_mask(key_valid, causal=True, zero_empty=zero_empty, heads=heads)
 
     def encode(self, tokens: Tensor, valid: Tensor) -> Tensor:
         x, key_valid = self._inputs(tokens, valid)
-        mask = self._mask(key_valid, zero_empty=True)
+        mask = self._mask(key_valid, zero_empty=True, tokens=x)
         for block in self.blocks:
             x = block(x, mask)
         return self.norm(x)
@@ -98,7 +100,7 @@ class TemporalBranch(nn.Module):
         x, key_valid = self._inputs(tokens, valid)
         if len(self.blocks) == 0:
             return self.norm(x[:, -1])
-        mask = self._mask(key_valid, zero_empty=False)
+        mask = self._mask(key_valid, zero_empty=False, tokens=x)
         *blocks, last = self.blocks  # (iterating: a ModuleList slice builds a new ModuleList)
         for block in blocks:
             x = block(x, mask)

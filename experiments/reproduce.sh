@@ -127,8 +127,10 @@ for f in sorted(glob.glob(sys.argv[1] + "/av1_real/train/**/metrics.json", recur
                   '+bench.variants={dense: {temporal_attention: dense, spatial_attention: dense}, sparse: {temporal_attention: sparse, spatial_attention: sparse}, weighted: {temporal_attention: weighted, spatial_attention: weighted}}')
         fi
         first=0
+        # CRAT-Pred (rebuilt, mfp/model/peers.py) in every run: the ratio to the fastest
+        # map-free peer is measured in the same process as each backend
         $PY -m mfp.run task=bench data=av1_real data.root="$AV1" ckpt_path="$ckpt" run_name=av1_real \
-          bench.backend="$backend" 'bench.batch_sizes=[1,32,64]' "${extras[@]}" \
+          bench.backend="$backend" 'bench.batch_sizes=[1,32,64]' 'bench.compare=[peer_crat_pred]' "${extras[@]}" \
           paths.log_dir="$LOGS/bench" || true
       done
     else

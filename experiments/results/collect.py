@@ -53,6 +53,8 @@ class BenchSummary(TypedDict):
     peak_fraction: dict[str, float]  # {runner: fraction of the fp32 peak at the largest batch}
     largest_batch: int | None     # that batch size (None: no batch sizes)
     warmup: int | None            # untimed forwards before them (bench.warmup)
+    peers: dict[str, dict]        # {`peer_<name>`: {"latency_ms": {batch: ms}, "ops": n,
+                                  #   "peak_fraction": f}}: peers timed beside the model
 
 
 class Job(TypedDict):
@@ -285,12 +287,17 @@ def _bench_summary(path: Path) -> BenchSummary | None:
         "iters": _get(b, "config", "iters"), "warmup": _get(b, "config", "warmup"),
         "rounds": _get(b, "config", "rounds"),
         "ops": _get(b, "batches", "1", "operator_calls", "model[eager]", "top_level"),
-        "peak_fraction": {}, "largest_batch": None}
+        "peak_fraction": {}, "largest_batch": None, "peers": {}}
     batches = b.get("batches") or {}
     for bs, entry in batches.items():
         for runner, stats in (entry.get("timings") or {}).items():
             if runner in (main, "model[eager]"):
                 out["latency_ms"].setdefault(runner, {})[str(bs)] = stats.get("median_ms")
+            elif runner.startswith("peer_") and runner.endswith("[eager]"):
+                peer = out["peers"].setdefault(runner.split("[")[0], {"latency_ms": {}})
+                peer["latency_ms"][str(bs)] = stats.get("median_ms")
+                if str(bs) == "1":
+                    peer["ops"] = _get(entry, "operator_calls", runner, "top_level")
     sizes = [int(bs) for bs in batches if str(bs).isdigit()]
     if sizes:
         out["largest_batch"] = max(sizes)
@@ -299,4 +306,6 @@ def _bench_summary(path: Path) -> BenchSummary | None:
                                 for runner, stats in largest.items()
                                 if runner in (main, "model[eager]")
                                 and isinstance(stats.get("fraction_of_fp32_peak"), (int, float))}
+        for name, peer in out["peers"].items():
+            peer["peak_fraction"] = _get(largest, f"{name}[eager]", "fraction_of_fp32_peak")
     return out

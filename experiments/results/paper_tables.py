@@ -197,6 +197,7 @@ def table3(runs: list[Job], blocks: Blocks, paper: dict, digits: int) -> list[Ta
                fmt_paper(row.get("minFDE_6")), "not stated in the paper", "paper", DASH, DASH])
     t.rule()
     by_dir = {r["dir"]: r for rows in blocks.values() for rs in rows.values() for r in rs}
+    peer_rows: dict[str, list[str]] = {}
     for r in benches:
         b = r["bench"]
         fde = DASH
@@ -224,10 +225,49 @@ def table3(runs: list[Job], blocks: Blocks, paper: dict, digits: int) -> list[Ta
         t.add([f"mfp (ours, `{r['run_name']}`, {b.get('backend')})", "map-free", cell, fde, hw,
                f"`task=bench`, {b.get('mean_agents')} agents/scene",
                str(b["ops"]) if b.get("ops") is not None else DASH, work])
+        for name, peer in (b.get("peers") or {}).items():
+            if name not in peer_rows:  # one row per peer; each bench's ratios below
+                peer_rows[name] = _peer_row(name, peer, b, hw)
+            t.notes.append(_peer_ratio(name, peer, b))
+    for row in peer_rows.values():
+        t.add(row)
     t.notes.append("The paper does not state the hardware of its timings; ours are medians of "
                    f"{_protocol(benches)} (mfp/bench) on the CPU named. "
                    "Different hardware: compare orders of magnitude, not the values.")
     return [t]
+
+
+# the peers `task=bench bench.compare=[peer_<name>]` times beside mfp (mfp/model/peers.py)
+PEERS = {"peer_crat_pred": "CRAT-Pred"}
+
+
+def _peer_row(name: str, peer: dict, b: dict, hw: str) -> list[str]:
+    """A peer timed in the same process as mfp: its latency, operators and % of peak."""
+    lat = peer.get("latency_ms") or {}
+    cell = f"{lat['1']:.2f}" if lat.get("1") is not None else DASH
+    if lat.get("32") is not None:
+        cell += f" (batch 32: {lat['32'] / 32:.2f} per scene)"
+    frac = peer.get("peak_fraction")
+    work = (f"{100 * frac:.1f} % at batch {b.get('largest_batch')}"
+            if isinstance(frac, (int, float)) else DASH)
+    return [f"{PEERS.get(name, name)} (rebuilt from its paper, `{name}`, eager, random weights)",
+            "map-free", cell, DASH, hw, f"`task=bench` beside mfp, {b.get('mean_agents')} "
+            "agents/scene", str(peer["ops"]) if peer.get("ops") is not None else DASH, work]
+
+
+def _peer_ratio(name: str, peer: dict, b: dict) -> str:
+    """'time of mfp (aoti) / CRAT-Pred's: 0.62x at batch 1, ...', per runner and batch size."""
+    lat = peer.get("latency_ms") or {}
+    parts = []
+    for runner in dict.fromkeys([b["main_runner"], "model[eager]"]):
+        ours = b["latency_ms"].get(runner, {})
+        ratios = [f"{ours[bs] / lat[bs]:.2f}x at batch {bs}"
+                  for bs in sorted(lat, key=int) if ours.get(bs) and lat.get(bs)]
+        if ratios:
+            parts.append(f"mfp ({runner.split('[')[1].rstrip(']')}) / {PEERS.get(name, name)}: "
+                         + ", ".join(ratios))
+    return ("Time ratios measured side by side in one process (same scenes and threads, "
+            "alternating rounds): " + "; ".join(parts) + ".") if parts else ""
 
 
 def _protocol(benches: list[Job]) -> str:

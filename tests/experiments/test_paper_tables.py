@@ -132,6 +132,25 @@ def test_table3_states_operators_and_fraction_of_peak(paper, tmp_path):
     assert paper_row[6:] == ["—", "—"]
 
 
+def test_table3_shows_a_peer_timed_beside_the_model_and_the_ratios(paper, tmp_path):
+    d = bench_job(tmp_path, "bench", None, {"1": 1.0, "32": 16.0}, backend="aoti")
+    report = d / "bench.json"
+    b = json.loads(report.read_text())
+    for bs, (eager, peer) in {"1": (2.0, 1.6), "32": (20.0, 20.0)}.items():
+        b["batches"][bs]["timings"]["model[eager]"] = {"median_ms": eager}
+        b["batches"][bs]["timings"]["peer_crat_pred[eager]"] = {
+            "median_ms": peer, "fraction_of_fp32_peak": 0.1 if bs == "1" else 0.3}
+    b["batches"]["1"]["operator_calls"] = {"model[eager]": {"top_level": 219},
+                                           "peer_crat_pred[eager]": {"top_level": 158}}
+    report.write_text(json.dumps(b))
+    t3 = build_tables(collect_runs(tmp_path), paper)["table3"]
+    peer = row_of(t3, "CRAT-Pred (rebuilt")
+    assert peer[2] == "1.60 (batch 32: 0.62 per scene)"
+    assert peer[6:] == ["158", "30.0 % at batch 32"]
+    assert ("mfp (aoti) / CRAT-Pred: 0.62x at batch 1, 0.80x at batch 32; "
+            "mfp (eager) / CRAT-Pred: 1.25x at batch 1, 1.00x at batch 32.") in t3
+
+
 def test_table3_beside_a_compiled_backend_shows_eager_too(paper, tmp_path):
     d = bench_job(tmp_path, "bench", None, {"1": 2.5}, backend="compile")
     report = d / "bench.json"

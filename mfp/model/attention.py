@@ -51,15 +51,17 @@ Speed (each is the same function, pinned by the tests and the frozen reference o
 - The mixes are one `torch.lerp` each: `lerp(SA, DA, G) = G DA + (1 - G) SA`, and for
   `weighted` `lerp(SA, DA, w_1)` (w_1 + w_2 = 1).
 - The gate's `[B, L_q, L_k, H]` hidden tensor is allocated once (ReLU and sigmoid in place).
-  In training, the mix and the gate are autograd Functions that save their inputs and
-  recompute the score-sized intermediates (and the hidden tensor) in backward
+  On the composed path in training, the mix and the gate are autograd Functions that save
+  their inputs and recompute the score-sized intermediates (and the hidden tensor) in backward
   (`mfp.model.scores`): about 30 % less saved for backward, the same gradients.
-- In eager CPU inference the explicit modes (selective, weighted, sparse) hand the packed
-  projections and the mask to one call of a fused C kernel (`mfp.model.native`): scores,
-  softmax, ReLU^2, the pair gate, the mix and the value product per scene in cache, heads
-  merged on output, instead of ~15 operators over score-sized tensors. Without a C compiler,
-  and wherever autograd records or a graph is traced, compiled or exported, the composed
-  operators below run (the same function; tests compare the two).
+- In eager CPU inference and training the explicit modes (selective, weighted, sparse) hand
+  the packed projections and the mask to one call of a fused C kernel (`mfp.model.native`):
+  scores, softmax, ReLU^2, the pair gate, the mix (and in training the attention dropout) and
+  the value product per scene in cache, heads merged on output, instead of ~15 operators over
+  score-sized tensors; in training its backward recomputes those from the inputs instead of
+  saving them. Without a C compiler, under autocast, and wherever a graph is traced, compiled
+  or exported, the composed operators below run (the same function; tests compare the two,
+  values and gradients).
 - Linear calls go through `mfp.model.fused`: one oneDNN call with the bias (and the FFN's GELU)
   fused in for GEMMs from ~2.5 M multiply-adds in eager inference (at batch 1 the token-wide
   projections of the temporal encoder), `F.linear` everywhere else.
@@ -293,8 +295,9 @@ class SelectiveAttention(nn.Module):
         l_k = context.shape[1]
         h, d = self.heads, self.head_dim
         dropout = self.dropout if self.training else 0.0
-        if self.mode != "dense" and dropout == 0.0 and native.active(query):
-            return self._merge(self._fused_score_map(query, context, mask), mask)
+        if self.mode != "dense" and (dropout == 0.0 and native.active(query)
+                                     or native.trainable(query)):
+            return self._merge(self._fused_score_map(query, context, mask, dropout), mask)
         q, k, v, gate_u, gate_v = self._heads(query, context)
         if self.mode == "dense":
             # strided head views; the fused kernel reads them in place
@@ -318,9 +321,11 @@ class SelectiveAttention(nn.Module):
         out = torch.bmm(attn.view(b * h, l_q, l_k), v).view(b, h, l_q, d).transpose(1, 2)
         return self._merge(out, mask)
 
-    def _fused_score_map(self, query: Tensor, context: Tensor, mask: AttentionMask) -> Tensor:
+    def _fused_score_map(self, query: Tensor, context: Tensor, mask: AttentionMask,
+                         dropout: float) -> Tensor:
         """The heads' merged values [B, L_q, D] from one call of the fused kernel
-        (`mfp.model.native`), read in place from the packed projections."""
+        (`mfp.model.native`), read in place from the packed projections; in training an
+        autograd node whose backward is the kernel's, with dropout p on the weights."""
         gated = self.mode == "selective"
         hidden, dim = (self.gate_hidden if gated else 0), self.dim
         if context is query:  # [gate_q | q | k | v | gate_k]
@@ -334,7 +339,7 @@ class SelectiveAttention(nn.Module):
         return native.score_map(
             q_src, q_col, 0, c_src, k_col, k_col + dim, k_col + 2 * dim, mask.bias,
             heads=self.heads, head_dim=self.head_dim, gate_hidden=hidden, mode=self.mode,
-            scale=self.scale, gate_weight=gate_w, gate_bias=gate_b, mix=mix)
+            scale=self.scale, gate_weight=gate_w, gate_bias=gate_b, mix=mix, dropout=dropout)
 
     def _merge(self, heads: Tensor, mask: AttentionMask) -> Tensor:
         """[B, L_q, h, d_k] (or [B, L_q, D]) -> output projection [B, L_q, D], rows without a

@@ -4,13 +4,24 @@ first use and called through ctypes.
 `score_map(...)` equals, to float rounding, the composed path of `SelectiveAttention` from the
 scaled, masked scores to the heads' merged values (softmax, ReLU^2, the pair gate, the mix and
 the value product) for the selective, weighted and sparse modes; the tests compare the two, and
-the frozen reference outputs pin both. It runs only in eager CPU fp32 inference (`active`):
-autograd, tracing, compiling, exporting and autocast keep the composed ops, whose graphs the
-exporters and inductor understand.
+the frozen reference outputs pin both. It runs in eager CPU fp32 inference (`active`) and
+training (`trainable`); tracing, compiling, exporting and autocast keep the composed ops, whose
+graphs the exporters and inductor understand.
+
+Training: where autograd records, `score_map` is one autograd node (`_ScoreMap`) whose forward
+also applies dropout to the attention weights and whose backward is the kernel's too. It saves
+the inputs (the packed projections, which their Linear produced anyway) and two floats per
+query row and head (the softmax's maximum and normaliser), and recomputes the score-sized
+intermediates in backward; the composed path keeps the scores, the softmax, the mixed weights,
+the dropout mask, the gate and the head-split copies of q, k and v. The dropout mask is a hash
+of a seed drawn from torch's generator and of each weight's index: the same distribution as
+`F.dropout` (keep with 1 - p, kept weights scaled by 1 / (1 - p); p resolved to 2^-24), another
+random stream, replayed exactly in backward and in a checkpoint's recompute (which restores the
+generator).
 
 Why C and ctypes: the kernel needs no PyTorch headers, so gcc builds it in about a second
 (a torch C++ extension takes most of a minute), and one ctypes call costs a few microseconds
-against the ~15 operator dispatches it replaces. It links the OpenMP runtime the process
+against the ~15 operator dispatches it replaces (~30 with their backward). It links the OpenMP runtime the process
 already has (PyTorch's libgomp), so it runs on the same threads as PyTorch's own kernels.
 
 Build: `$CC` (else `cc`) with `-O3 -march=native -fopenmp`, into `$MFP_KERNEL_CACHE` (else
@@ -110,11 +121,18 @@ def _load() -> ctypes.CDLL | None:
             log.info("built mfp's fused selective-attention kernel in %.1f s: %s",
                      time.perf_counter() - start, path)
         lib = ctypes.CDLL(str(path))
-        fn = lib.mfp_selective_attention
-        i64, ptr, f32 = ctypes.c_int64, ctypes.c_void_p, ctypes.c_float
-        fn.argtypes = [i64] * 6 + [ptr] + [i64] * 4 + [ptr] + [i64] * 5 + [ptr] + [i64] * 3 + [
-            ctypes.c_int, f32, ptr, ptr, ptr, ptr, ctypes.c_int]
-        fn.restype = ctypes.c_int
+        i64, ptr, f32, cint = ctypes.c_int64, ctypes.c_void_p, ctypes.c_float, ctypes.c_int
+        # the problem: shapes, both inputs' layouts, the mask's, the mode and its parameters
+        problem = ([i64] * 6 + [ptr] + [i64] * 4 + [ptr] + [i64] * 5 + [ptr] + [i64] * 3
+                   + [cint, f32, ptr, ptr, ptr])
+        lib.mfp_selective_attention.argtypes = problem + [ptr, cint]
+        lib.mfp_selective_attention_train.argtypes = problem + [f32, ctypes.c_uint64, ptr, ptr,
+                                                                cint]
+        lib.mfp_selective_attention_backward.argtypes = problem + [
+            f32, ctypes.c_uint64, ptr, ptr, ptr, i64, i64, ptr, i64, i64, ptr, cint]
+        for fn in (lib.mfp_selective_attention, lib.mfp_selective_attention_train,
+                   lib.mfp_selective_attention_backward):
+            fn.restype = cint
         _library = lib
     except (OSError, RuntimeError, subprocess.SubprocessError) as err:
         _failure = f"{type(err).__name__}: {err}"
@@ -139,11 +157,99 @@ def active(x: Tensor) -> bool:
             and _load() is not None)
 
 
+def trainable(x: Tensor) -> bool:
+    """Whether `score_map` runs for `x` where autograd records: eager CPU fp32 training (its
+    backward is the kernel's too), outside tracing, compiling, exporting and autocast."""
+    return (_enabled and torch.is_grad_enabled() and x.device.type == "cpu"
+            and x.dtype == torch.float32 and not torch.jit.is_tracing()
+            and not torch.jit.is_scripting() and not torch.compiler.is_compiling()
+            and not torch.compiler.is_exporting() and not torch.is_autocast_enabled("cpu")
+            and _load() is not None)
+
+
+def _pointer(t: Tensor | None) -> int:
+    return 0 if t is None else t.data_ptr()
+
+
+def _problem(query: Tensor, q_col: int, u_col: int, context: Tensor, k_col: int, v_col: int,
+             g_col: int, bias: Tensor, heads: int, head_dim: int, gate_hidden: int, mode: str,
+             scale: float, gate_weight: Tensor | None, gate_bias: Tensor | None,
+             mix: Tensor | None) -> list:
+    """The arguments every entry point of the kernel starts with."""
+    if query.stride(2) != 1 or context.stride(2) != 1 or bias.dtype != torch.float32:
+        raise ValueError("score_map needs fp32 inputs with unit stride along the channels")
+    m_row = bias.stride(2) if bias.shape[2] > 1 else 0
+    return [query.shape[0], query.shape[1], context.shape[1], heads, head_dim, gate_hidden,
+            query.data_ptr(), query.stride(0), query.stride(1), q_col, u_col,
+            context.data_ptr(), context.stride(0), context.stride(1), k_col, v_col, g_col,
+            bias.data_ptr(), bias.stride(0), m_row, bias.stride(3),
+            MODES[mode], scale, _pointer(gate_weight), _pointer(gate_bias), _pointer(mix)]
+
+
+class _ScoreMap(torch.autograd.Function):
+    """The kernel's forward (with dropout) and backward as one autograd node. It saves the two
+    packed projections, the mask, the gate's parameters and two floats per query row and head;
+    the composed path saves the score-sized tensors (scores, softmax, mixed weights, the
+    dropout mask, the gate) instead."""
+
+    @staticmethod
+    def forward(ctx, query, context, bias, gate_weight, gate_bias, mix, spec):
+        (q_col, u_col, k_col, v_col, g_col, heads, head_dim, gate_hidden, mode, scale,
+         dropout) = spec
+        args = _problem(query, q_col, u_col, context, k_col, v_col, g_col, bias, heads,
+                        head_dim, gate_hidden, mode, scale, gate_weight, gate_bias, mix)
+        b, l_q = query.shape[0], query.shape[1]
+        out = query.new_empty(b, l_q, heads * head_dim)
+        stats = query.new_empty(b, heads, l_q, 2)
+        # drawn from torch's generator, so seeding and checkpoint recomputes replay the mask
+        seed = int(torch.randint(0, 2**62, (1,)).item()) if dropout > 0.0 else 0
+        threads = torch.get_num_threads()
+        if _library.mfp_selective_attention_train(*args, dropout, seed, out.data_ptr(),
+                                                  stats.data_ptr(), threads):
+            raise MemoryError("the selective-attention kernel could not allocate its scratch")
+        ctx.save_for_backward(query, context, bias, gate_weight, gate_bias, mix, stats)
+        ctx.spec, ctx.seed, ctx.same = spec, seed, context is query
+        return out
+
+    @staticmethod
+    def backward(ctx, grad_out):
+        query, context, bias, gate_weight, gate_bias, mix, stats = ctx.saved_tensors
+        (q_col, u_col, k_col, v_col, g_col, heads, head_dim, gate_hidden, mode, scale,
+         dropout) = ctx.spec
+        args = _problem(query, q_col, u_col, context, k_col, v_col, g_col, bias, heads,
+                        head_dim, gate_hidden, mode, scale, gate_weight, gate_bias, mix)
+        grad_out = grad_out.contiguous()
+        grad_query = torch.zeros_like(query, memory_format=torch.contiguous_format)
+        # self-attention: one buffer (q, u and k, v, g are different columns of it)
+        grad_context = grad_query if ctx.same else torch.zeros_like(
+            context, memory_format=torch.contiguous_format)
+        threads = torch.get_num_threads()
+        partials = query.new_zeros(threads, gate_hidden + 2)
+        if _library.mfp_selective_attention_backward(
+                *args, dropout, ctx.seed, stats.data_ptr(), grad_out.data_ptr(),
+                grad_query.data_ptr(), grad_query.stride(0), grad_query.stride(1),
+                grad_context.data_ptr(), grad_context.stride(0), grad_context.stride(1),
+                partials.data_ptr(), threads):
+            raise MemoryError("the selective-attention kernel could not allocate its scratch")
+        params = partials.sum(0)
+        grad_w = grad_b = grad_mix = None
+        if mode == "selective":
+            grad_w = params[:gate_hidden].view_as(gate_weight)
+            grad_b = params[gate_hidden:gate_hidden + 1].view_as(gate_bias)
+        if mode == "weighted":  # the kernel reads w_1 = mix[0]
+            grad_mix = torch.zeros_like(mix)
+            grad_mix[0] = params[gate_hidden + 1]
+        return (grad_query, None if ctx.same else grad_context, None, grad_w, grad_b,
+                grad_mix, None)
+
+
 def score_map(query: Tensor, q_col: int, u_col: int, context: Tensor, k_col: int, v_col: int,
               g_col: int, bias: Tensor, *, heads: int, head_dim: int, gate_hidden: int,
               mode: str, scale: float, gate_weight: Tensor | None, gate_bias: Tensor | None,
-              mix: Tensor | None) -> Tensor:
-    """The heads' attention values, merged: [B, L_q, heads * head_dim].
+              mix: Tensor | None, dropout: float = 0.0) -> Tensor:
+    """The heads' attention values, merged: [B, L_q, heads * head_dim]; where autograd
+    records, an autograd node whose backward is the kernel's (dropout p on the attention
+    weights in training).
 
     query [B, L_q, C_q] holds q at column q_col (and the gate's query half at u_col);
     context [B, L_k, C_k] holds k, v and the gate's key half at k_col, v_col, g_col (the same
@@ -151,22 +257,13 @@ def score_map(query: Tensor, q_col: int, u_col: int, context: Tensor, k_col: int
     where a key is allowed, -inf where not. gate_weight [1, H] and gate_bias [1] (selective) or
     mix, the dense weight w_1 (weighted), as tensors (read in place, no host copy).
     """
-    fn = _library.mfp_selective_attention
-    b, l_q = query.shape[0], query.shape[1]
-    l_k = context.shape[1]
-    if query.stride(2) != 1 or context.stride(2) != 1 or bias.dtype != torch.float32:
-        raise ValueError("score_map needs fp32 inputs with unit stride along the channels")
-    out = query.new_empty(b, l_q, heads * head_dim)
-    gate_w = 0 if gate_weight is None else gate_weight.data_ptr()
-    gate_b = 0 if gate_bias is None else gate_bias.data_ptr()
-    mix_p = 0 if mix is None else mix.data_ptr()
-    m_row = bias.stride(2) if bias.shape[2] > 1 else 0
-    failed = fn(b, l_q, l_k, heads, head_dim, gate_hidden,
-                query.data_ptr(), query.stride(0), query.stride(1), q_col, u_col,
-                context.data_ptr(), context.stride(0), context.stride(1), k_col, v_col, g_col,
-                bias.data_ptr(), bias.stride(0), m_row, bias.stride(3),
-                MODES[mode], scale, gate_w, gate_b, mix_p, out.data_ptr(),
-                torch.get_num_threads())
-    if failed:
+    if torch.is_grad_enabled():
+        spec = (q_col, u_col, k_col, v_col, g_col, heads, head_dim, gate_hidden, mode,
+                float(scale), float(dropout))
+        return _ScoreMap.apply(query, context, bias, gate_weight, gate_bias, mix, spec)
+    args = _problem(query, q_col, u_col, context, k_col, v_col, g_col, bias, heads, head_dim,
+                    gate_hidden, mode, scale, gate_weight, gate_bias, mix)
+    out = query.new_empty(query.shape[0], query.shape[1], heads * head_dim)
+    if _library.mfp_selective_attention(*args, out.data_ptr(), torch.get_num_threads()):
         raise MemoryError("the selective-attention kernel could not allocate its scratch")
     return out

@@ -96,14 +96,13 @@ def test_the_thread_count_does_not_change_the_result() -> None:
     assert torch.equal(outs[0], outs[1])
 
 
-def test_it_runs_only_in_eager_inference(monkeypatch) -> None:
+def test_it_runs_only_in_eager_mode(monkeypatch) -> None:
     calls = []
     real = native.score_map
     monkeypatch.setattr(native, "score_map", lambda *a, **k: calls.append(1) or real(*a, **k))
     attn = layer("selective", 64, 4, 16)
     x = torch.randn(2, 9, 64, requires_grad=True)
     mask = build_attention_mask(torch.ones(2, 9, dtype=torch.bool), causal=True, heads=4)
-    attn(x, x, mask).sum().backward()  # autograd records: composed
     with torch.no_grad():
         attn.train()
         attn.dropout = 0.1
@@ -119,7 +118,8 @@ def test_it_runs_only_in_eager_inference(monkeypatch) -> None:
     assert calls == []
     with torch.inference_mode():
         attn(x, x, mask)
-    assert calls == [1]
+    attn(x, x, mask).sum().backward()  # autograd records: the kernel's node
+    assert calls == [1, 1]
 
 
 def test_without_a_compiler_the_composed_path_runs(monkeypatch, tmp_path, caplog) -> None:
@@ -162,3 +162,141 @@ def test_concurrent_builds_leave_one_whole_library(monkeypatch, tmp_path) -> Non
     import ctypes
 
     assert hasattr(ctypes.CDLL(str(target)), "mfp_selective_attention")
+
+
+def gradients(attn: SelectiveAttention, q: torch.Tensor | None, x: torch.Tensor, mask,
+              weights: torch.Tensor) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """The layer's output and the gradients of <output, weights> for its parameters and
+    input leaves (q None: self-attention)."""
+    attn.zero_grad()
+    inputs = [t for t in ([x] if q is None else [q, x]) if t.is_leaf]
+    for t in inputs:
+        t.grad = None
+    out = attn(x if q is None else q, x, mask)
+    (out * weights).sum().backward()
+    grads = {n: p.grad.clone() for n, p in attn.named_parameters() if p.grad is not None}
+    grads.update({f"input{i}": t.grad.clone() for i, t in enumerate(inputs)})
+    return out.detach(), grads
+
+
+@pytest.mark.parametrize("mode", ["selective", "weighted", "sparse"])
+@pytest.mark.parametrize("case", ["self", "cross", "last query"])
+@pytest.mark.parametrize(("dim", "heads", "gate_hidden"), [(64, 4, 16), (24, 2, 5), (64, 2, 20)])
+def test_training_gradients_equal_the_composed_operators(mode, case, dim, heads,
+                                                         gate_hidden) -> None:
+    """Without dropout the kernel's autograd node has the composed path's output and
+    gradients: every parameter (the gate's and the mix logits' included) and both inputs,
+    also for head and gate widths that are not whole vectors."""
+    torch.manual_seed(3)
+    attn = layer(mode, dim, heads, gate_hidden)
+    length = 6 if case == "cross" else 22
+    x = torch.randn(5, 17 if case == "cross" else 22, dim, requires_grad=True)
+    valid = valid_keys(5, x.shape[1])
+    q = torch.randn(5, length, dim, requires_grad=True) if case == "cross" else None
+    if case == "cross":
+        mask = build_attention_mask(valid, heads=heads)
+    else:
+        mask = build_attention_mask(valid, causal=True, heads=heads)
+    if case == "last query":
+        q, mask = x[:, -1:], mask.last_query()
+    weights = torch.randn(5, 1 if case == "last query" else length, dim)
+    previous = native.set_native(False)
+    try:
+        want, want_grads = gradients(attn, q, x, mask, weights)
+        native.set_native(True)
+        got, got_grads = gradients(attn, q, x, mask, weights)
+    finally:
+        native.set_native(previous)
+    torch.testing.assert_close(got, want, atol=1e-5, rtol=1e-5)
+    assert set(got_grads) == set(want_grads)
+    for name, grad in want_grads.items():
+        torch.testing.assert_close(got_grads[name], grad, atol=1e-5, rtol=1e-4, msg=name)
+
+
+D, GATE = 16, 8  # one head of 16 channels, a gate of 8 (the direct kernel tests below)
+
+
+def packed_inputs(seed: int, keys: int = 12, one_hot_values: bool = False):
+    """Packed projections for one head: query side [u | q] [3, 9, GATE + D], context side
+    [k | v | g] [3, keys, 2 D + GATE]; with `one_hot_values` v_k = e_k, so that output channel
+    k of a query row is that row's attention weight on key k."""
+    g = torch.Generator().manual_seed(seed)
+    q_src = torch.randn(3, 9, GATE + D, generator=g)
+    c_src = torch.randn(3, keys, 2 * D + GATE, generator=g)
+    if one_hot_values:
+        c_src[..., D:2 * D] = 0.0
+        c_src[:, torch.arange(keys), D + torch.arange(keys)] = 1.0
+    params = torch.randn(1, GATE, generator=g), torch.randn(1, generator=g)
+    if not one_hot_values:  # the gate's hidden units well inside ReLU's linear part: the
+        q_src[..., :GATE] += 4.0  # central differences below then never straddle a kink
+    return q_src, c_src, params
+
+
+def kernel(mode: str, q_src, c_src, params, dropout: float, mask_seed: int):
+    """The kernel's (autograd) forward; the dropout mask's seed is drawn from torch's
+    generator, seeded here, so equal `mask_seed`s give equal masks."""
+    torch.manual_seed(mask_seed)
+    return native.score_map(
+        q_src, GATE, 0, c_src, 0, D, 2 * D, torch.zeros(3, 1, 9, c_src.shape[1]), heads=1,
+        head_dim=D, gate_hidden=GATE if mode == "selective" else 0, mode=mode, scale=0.25,
+        gate_weight=params[0], gate_bias=params[1], mix=torch.tensor([0.3, 0.7]),
+        dropout=dropout)
+
+
+@pytest.mark.parametrize("mode", ["selective", "weighted", "sparse"])
+def test_dropout_drops_weights_at_its_rate_and_scales_the_rest(mode) -> None:
+    q_src, c_src, params = packed_inputs(0, one_hot_values=True)
+    with torch.enable_grad():  # the training forward
+        full = kernel(mode, q_src, c_src, params, 0.0, 0)[..., :12].detach()
+        dropped = kernel(mode, q_src, c_src, params, 0.3, 0)[..., :12].detach()
+        again = kernel(mode, q_src, c_src, params, 0.3, 0)[..., :12].detach()
+        other = kernel(mode, q_src, c_src, params, 0.3, 1)[..., :12].detach()
+    kept = dropped != 0
+    torch.testing.assert_close(dropped[kept], full[kept] / 0.7, atol=1e-5, rtol=1e-5)
+    rate = 1.0 - kept[full != 0].float().mean().item()
+    assert 0.2 < rate < 0.4  # ~320 nonzero weights: about 4 standard deviations of 0.3
+    assert torch.equal(again, dropped)  # the mask replays from torch's generator
+    assert not torch.equal(other != 0, kept)
+
+
+@pytest.mark.parametrize("mode", ["selective", "weighted", "sparse"])
+def test_dropout_gradients_agree_with_finite_differences(mode) -> None:
+    """With the mask fixed (the same seed for every call) the backward is the forward's
+    derivative: central differences along random directions of both inputs."""
+    q_src, c_src, params = packed_inputs(5)
+    q_src.requires_grad_(True)
+    c_src.requires_grad_(True)
+    cotangent = torch.randn(3, 9, D)
+    (kernel(mode, q_src, c_src, params, 0.3, 7) * cotangent).sum().backward()
+    g = torch.Generator().manual_seed(6)
+    dq, dc = torch.randn(q_src.shape, generator=g), torch.randn(c_src.shape, generator=g)
+    analytic = float((q_src.grad * dq).sum() + (c_src.grad * dc).sum())
+    eps = 1e-2
+
+    def loss(sign: float) -> float:
+        with torch.enable_grad():
+            out = kernel(mode, (q_src + sign * eps * dq).detach(),
+                         (c_src + sign * eps * dc).detach(), params, 0.3, 7)
+        return float((out * cotangent).sum().double())
+
+    numeric = (loss(1.0) - loss(-1.0)) / (2 * eps)
+    assert numeric == pytest.approx(analytic, rel=2e-2, abs=1e-2)
+
+
+def test_training_through_the_network_uses_the_kernel(monkeypatch) -> None:
+    """A training step of MFPNet runs its selective layers through the kernel's node."""
+    from mfp.model import MFPNet
+
+    calls = []
+    real = native._ScoreMap.apply
+    monkeypatch.setattr(native._ScoreMap, "apply",
+                        lambda *a: calls.append(1) or real(*a))
+    torch.manual_seed(0)
+    net = MFPNet(t_h=8, t_f=6, hidden=32, heads=2).train()
+    from tests.model.test_peers import scenes
+
+    batch = scenes([4, 3], t_h=8)
+    out = net(batch)
+    (out["traj"].square().mean() + out["vel"].square().mean()
+     + out["logits"].logsumexp(-1).mean()).backward()
+    assert calls and all(p.grad is not None for p in net.parameters() if p.requires_grad)

@@ -200,8 +200,9 @@ INPUT_SETTINGS = {
     "max_neighbors": "data.source.max_neighbors", "min_target_hist": "data.source.min_target_hist",
     "heading_min_dist": "data.source.heading_min_dist", "num_modes": "data.num_modes",
 }
-# Model settings that change neither the weights' meaning nor the outputs at inference
-INFERENCE_NEUTRAL = ("dropout",)
+# Model settings that change neither the weights' meaning nor the outputs at inference:
+# dropout, and the memory setting that runs the agent encoders in chunks
+INFERENCE_NEUTRAL = ("dropout", "chunk_rows")
 
 
 def saved_input_spec(info: dict) -> dict | None:

@@ -20,8 +20,9 @@ def test_eval_on_a_copied_data_set_uses_the_checkpoint(av1_sample_run):
     copy = run.tmp / "copied" / "elsewhere"
     shutil.copytree(run.root, copy)  # another folder, fresh mtimes
     out = run.tmp / "eval_copy"
+    # chunking the agent encoders is memory, not model: a checkpoint evaluates either way
     mfp_run([*run.overrides(root=copy), "task=eval", f"ckpt_path={run.ckpt}",
-             f"hydra.run.dir={out}"], cwd=run.tmp)
+             "model.net.chunk_rows=8", f"hydra.run.dir={out}"], cwd=run.tmp)
     rec = _record(out)
     assert rec.status == "ok" and "val/minFDE_6" in rec.val
     assert not list(out.glob("**/train*")), "eval built no training cache"

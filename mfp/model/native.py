@@ -125,13 +125,11 @@ def _load() -> ctypes.CDLL | None:
         # the problem: shapes, both inputs' layouts, the mask's, the mode and its parameters
         problem = ([i64] * 6 + [ptr] + [i64] * 4 + [ptr] + [i64] * 5 + [ptr] + [i64] * 3
                    + [cint, f32, ptr, ptr, ptr])
-        lib.mfp_selective_attention.argtypes = problem + [ptr, cint]
-        lib.mfp_selective_attention_train.argtypes = problem + [f32, ctypes.c_uint64, ptr, ptr,
-                                                                cint]
+        lib.mfp_selective_attention_forward.argtypes = problem + [f32, ctypes.c_uint64, ptr,
+                                                                  ptr, cint]
         lib.mfp_selective_attention_backward.argtypes = problem + [
             f32, ctypes.c_uint64, ptr, ptr, ptr, i64, i64, ptr, i64, i64, ptr, cint]
-        for fn in (lib.mfp_selective_attention, lib.mfp_selective_attention_train,
-                   lib.mfp_selective_attention_backward):
+        for fn in (lib.mfp_selective_attention_forward, lib.mfp_selective_attention_backward):
             fn.restype = cint
         _library = lib
     except (OSError, RuntimeError, subprocess.SubprocessError) as err:
@@ -204,8 +202,8 @@ class _ScoreMap(torch.autograd.Function):
         # drawn from torch's generator, so seeding and checkpoint recomputes replay the mask
         seed = int(torch.randint(0, 2**62, (1,)).item()) if dropout > 0.0 else 0
         threads = torch.get_num_threads()
-        if _library.mfp_selective_attention_train(*args, dropout, seed, out.data_ptr(),
-                                                  stats.data_ptr(), threads):
+        if _library.mfp_selective_attention_forward(*args, dropout, seed, out.data_ptr(),
+                                                    stats.data_ptr(), threads):
             raise MemoryError("the selective-attention kernel could not allocate its scratch")
         ctx.save_for_backward(query, context, bias, gate_weight, gate_bias, mix, stats)
         ctx.spec, ctx.seed, ctx.same = spec, seed, context is query
@@ -264,6 +262,7 @@ def score_map(query: Tensor, q_col: int, u_col: int, context: Tensor, k_col: int
     args = _problem(query, q_col, u_col, context, k_col, v_col, g_col, bias, heads, head_dim,
                     gate_hidden, mode, scale, gate_weight, gate_bias, mix)
     out = query.new_empty(query.shape[0], query.shape[1], heads * head_dim)
-    if _library.mfp_selective_attention(*args, out.data_ptr(), torch.get_num_threads()):
+    if _library.mfp_selective_attention_forward(*args, 0.0, 0, out.data_ptr(), 0,
+                                                torch.get_num_threads()):
         raise MemoryError("the selective-attention kernel could not allocate its scratch")
     return out

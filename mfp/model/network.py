@@ -34,10 +34,10 @@ Open choices resolved (beyond those in each part's docstring):
   with this scaling the same learnt spread of modes carries over to a test scene whose agents
   move faster than the training scenes' (ETH/UCY's leave-one-out folds), and the floor keeps a
   standing agent's modes from collapsing onto its position.
-- `chunk_rows` (off by default; memory, not modelling): a batch with more than that many agent
-  rows (B x A, padding included) runs the per-agent encoders (embedding, filter, temporal
-  branches) in chunks of at most that many rows, and in training each chunk is checkpointed:
-  it keeps only its input and is recomputed in backward on its own. Only one chunk's
+- `chunk_rows` (1280 by default, None for one pass; memory, not modelling): a batch with more
+  than that many agent rows (B x A, padding included) runs the per-agent encoders (embedding,
+  filter, temporal branches) in chunks of at most that many rows, and in training each chunk
+  is checkpointed: it keeps only its input and is recomputed in backward on its own. Only one chunk's
   activations (or, in evaluation, its temporaries) are then alive at a time, so the largest
   batches of a size-bucketed epoch (a few with ~60 agents per scene beside a median of ~15, at
   an evaluation batch of 128) do not set the process's peak memory. The encoders treat every
@@ -107,7 +107,7 @@ class MFPNet(nn.Module):
         cv_window: int = 5,
         input_scale: Sequence[float] | None = None,
         offset_speed_floor: float | None = None,
-        chunk_rows: int | None = None,
+        chunk_rows: int | None = 1280,
         dt: float = 0.1,
     ) -> None:
         super().__init__()

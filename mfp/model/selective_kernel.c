@@ -24,7 +24,7 @@
  * self-attention), each [B, L, C] with unit stride along C and the given batch and row strides
  * and column offsets. The output is [B, L_q, heads * d], contiguous, heads merged.
  *
- * Training: `mfp_selective_attention_train` is the same forward with dropout on A (each kept
+ * Training: `mfp_selective_attention_forward` applies dropout to A (each kept
  * weight scaled by 1 / (1 - p); the keep decision is a hash of a seed and the weight's index,
  * so backward and a checkpoint's recompute draw the same mask) and keeps each row's softmax
  * maximum and normaliser. `mfp_selective_attention_backward` recomputes the rest from the
@@ -353,25 +353,10 @@ static int forward(const Problem *P, float *out, float *stats, int threads) {
     return failed;
 }
 
-int mfp_selective_attention(
-    int64_t batch, int64_t len_q, int64_t len_k, int64_t heads, int64_t head_dim,
-    int64_t gate_hidden,
-    const float *query, int64_t q_batch, int64_t q_row, int64_t q_col, int64_t u_col,
-    const float *context, int64_t c_batch, int64_t c_row, int64_t k_col, int64_t v_col,
-    int64_t g_col,
-    const float *bias, int64_t m_batch, int64_t m_row, int64_t m_key,
-    int mode, float scale, const float *gate_w, const float *gate_b, const float *mix,
-    float *out, int threads)
-{
-    Problem P = problem(batch, len_q, len_k, heads, head_dim, gate_hidden, query, q_batch, q_row,
-                        q_col, u_col, context, c_batch, c_row, k_col, v_col, g_col, bias,
-                        m_batch, m_row, m_key, mode, scale, gate_w, gate_b, mix, 0.0f, 0);
-    return forward(&P, out, NULL, threads);
-}
-
-/* the same, with dropout p (seeded) on the weights; stats [B, heads, L_q, 2]: each row's
- * maximum score and softmax normaliser, for the backward */
-int mfp_selective_attention_train(
+/* The forward: out [B, L_q, heads * d]; dropout p (0 in inference) on the weights, seeded;
+ * stats (NULL in inference) [B, heads, L_q, 2]: each row's maximum score and softmax
+ * normaliser, for the backward. Returns nonzero if a thread could not allocate its scratch. */
+int mfp_selective_attention_forward(
     int64_t batch, int64_t len_q, int64_t len_k, int64_t heads, int64_t head_dim,
     int64_t gate_hidden,
     const float *query, int64_t q_batch, int64_t q_row, int64_t q_col, int64_t u_col,

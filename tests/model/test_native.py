@@ -161,7 +161,7 @@ def test_concurrent_builds_leave_one_whole_library(monkeypatch, tmp_path) -> Non
     assert [p.name for p in tmp_path.iterdir()] == [target.name]  # no temporary left behind
     import ctypes
 
-    assert hasattr(ctypes.CDLL(str(target)), "mfp_selective_attention")
+    assert hasattr(ctypes.CDLL(str(target)), "mfp_selective_attention_forward")
 
 
 def gradients(attn: SelectiveAttention, q: torch.Tensor | None, x: torch.Tensor, mask,

@@ -208,27 +208,24 @@ def table3(runs: list[Job], blocks: Blocks, paper: dict, digits: int) -> list[Ta
                     v = tr["val"].get("val/minFDE_6")
                     fde = f"{v:.{digits}f} (val, `{tr['run_name']}`, {short_label(data_key(tr))})" \
                         if isinstance(v, (int, float)) else DASH
-        lat = b["latency_ms"].get(b["main_runner"], {})
         eager = b["latency_ms"].get("model[eager]", {})
-        cell = f"{lat['1']:.2f}" if lat.get("1") is not None else DASH
-        if lat.get("32") is not None:
-            cell += f" (batch 32: {lat['32'] / 32:.2f} per scene)"
+        cell = _latency_cell(b["latency_ms"].get(b["main_runner"], {}))
         if b["main_runner"] != "model[eager]" and eager.get("1"):
             cell += f"; eager {eager['1']:.2f}"
         hw = f"{b.get('cpu') or 'CPU'}, {b.get('threads')} threads, torch {b.get('torch')}"
         peak = b.get("peak_fraction") or {}
-        work = DASH
-        if b["main_runner"] in peak:
-            work = f"{100 * peak[b['main_runner']]:.1f} % at batch {b.get('largest_batch')}"
-            if b["main_runner"] != "model[eager]" and "model[eager]" in peak:
-                work += f"; eager {100 * peak['model[eager]']:.1f} %"
+        work = _peak_cell(peak.get(b["main_runner"]), b)
+        if b["main_runner"] in peak and b["main_runner"] != "model[eager]" \
+                and "model[eager]" in peak:
+            work += f"; eager {100 * peak['model[eager]']:.1f} %"
         t.add([f"mfp (ours, `{r['run_name']}`, {b.get('backend')})", "map-free", cell, fde, hw,
                f"`task=bench`, {b.get('mean_agents')} agents/scene",
                str(b["ops"]) if b.get("ops") is not None else DASH, work])
         for name, peer in (b.get("peers") or {}).items():
             if name not in peer_rows:  # one row per peer; each bench's ratios below
                 peer_rows[name] = _peer_row(name, peer, b, hw)
-            t.notes.append(_peer_ratio(name, peer, b))
+            if ratio := _peer_ratio(name, peer, b):
+                t.notes.append(ratio)
     for row in peer_rows.values():
         t.add(row)
     t.notes.append("The paper does not state the hardware of its timings; ours are medians of "
@@ -241,18 +238,28 @@ def table3(runs: list[Job], blocks: Blocks, paper: dict, digits: int) -> list[Ta
 PEERS = {"peer_crat_pred": "CRAT-Pred"}
 
 
-def _peer_row(name: str, peer: dict, b: dict, hw: str) -> list[str]:
-    """A peer timed in the same process as mfp: its latency, operators and % of peak."""
-    lat = peer.get("latency_ms") or {}
+def _latency_cell(lat: dict) -> str:
+    """'1.16 (batch 32: 0.74 per scene)' from {batch size: median ms}."""
     cell = f"{lat['1']:.2f}" if lat.get("1") is not None else DASH
     if lat.get("32") is not None:
         cell += f" (batch 32: {lat['32'] / 32:.2f} per scene)"
-    frac = peer.get("peak_fraction")
-    work = (f"{100 * frac:.1f} % at batch {b.get('largest_batch')}"
-            if isinstance(frac, (int, float)) else DASH)
+    return cell
+
+
+def _peak_cell(fraction, b: dict) -> str:
+    """'47.3 % at batch 64', or a dash without a fraction."""
+    if not isinstance(fraction, (int, float)):
+        return DASH
+    return f"{100 * fraction:.1f} % at batch {b.get('largest_batch')}"
+
+
+def _peer_row(name: str, peer: dict, b: dict, hw: str) -> list[str]:
+    """A peer timed in the same process as mfp: its latency, operators and % of peak."""
     return [f"{PEERS.get(name, name)} (rebuilt from its paper, `{name}`, eager, random weights)",
-            "map-free", cell, DASH, hw, f"`task=bench` beside mfp, {b.get('mean_agents')} "
-            "agents/scene", str(peer["ops"]) if peer.get("ops") is not None else DASH, work]
+            "map-free", _latency_cell(peer.get("latency_ms") or {}), DASH, hw,
+            f"`task=bench` beside mfp, {b.get('mean_agents')} agents/scene",
+            str(peer["ops"]) if peer.get("ops") is not None else DASH,
+            _peak_cell(peer.get("peak_fraction"), b)]
 
 
 def _peer_ratio(name: str, peer: dict, b: dict) -> str:

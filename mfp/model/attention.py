@@ -295,8 +295,9 @@ class SelectiveAttention(nn.Module):
         l_k = context.shape[1]
         h, d = self.heads, self.head_dim
         dropout = self.dropout if self.training else 0.0
-        if self.mode != "dense" and (dropout == 0.0 and native.active(query)
-                                     or native.trainable(query)):
+        # (dropout outside autograd, a train-mode forward under no_grad, stays composed)
+        if (self.mode != "dense" and (dropout == 0.0 or torch.is_grad_enabled())
+                and native.eligible(query)):
             return self._merge(self._fused_score_map(query, context, mask, dropout), mask)
         q, k, v, gate_u, gate_v = self._heads(query, context)
         if self.mode == "dense":

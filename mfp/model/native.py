@@ -4,8 +4,8 @@ first use and called through ctypes.
 `score_map(...)` equals, to float rounding, the composed path of `SelectiveAttention` from the
 scaled, masked scores to the heads' merged values (softmax, ReLU^2, the pair gate, the mix and
 the value product) for the selective, weighted and sparse modes; the tests compare the two, and
-the frozen reference outputs pin both. It runs in eager CPU fp32 inference (`active`) and
-training (`trainable`); tracing, compiling, exporting and autocast keep the composed ops, whose
+the frozen reference outputs pin both. It runs in eager CPU fp32 inference and training
+(`eligible`); tracing, compiling, exporting and autocast keep the composed ops, whose
 graphs the exporters and inductor understand.
 
 Training: where autograd records, `score_map` is one autograd node (`_ScoreMap`) whose forward
@@ -44,6 +44,7 @@ import subprocess
 import tempfile
 import time
 from pathlib import Path
+from typing import NamedTuple
 
 import torch
 from torch import Tensor
@@ -121,14 +122,11 @@ def _load() -> ctypes.CDLL | None:
             log.info("built mfp's fused selective-attention kernel in %.1f s: %s",
                      time.perf_counter() - start, path)
         lib = ctypes.CDLL(str(path))
-        i64, ptr, f32, cint = ctypes.c_int64, ctypes.c_void_p, ctypes.c_float, ctypes.c_int
-        # the problem: shapes, both inputs' layouts, the mask's, the mode and its parameters
-        problem = ([i64] * 6 + [ptr] + [i64] * 4 + [ptr] + [i64] * 5 + [ptr] + [i64] * 3
-                   + [cint, f32, ptr, ptr, ptr])
-        lib.mfp_selective_attention_forward.argtypes = problem + [f32, ctypes.c_uint64, ptr,
-                                                                  ptr, cint]
-        lib.mfp_selective_attention_backward.argtypes = problem + [
-            f32, ctypes.c_uint64, ptr, ptr, ptr, i64, i64, ptr, i64, i64, ptr, cint]
+        ptr, cint, i64 = ctypes.c_void_p, ctypes.c_int, ctypes.c_int64
+        problem = ctypes.POINTER(_Problem)
+        lib.mfp_selective_attention_forward.argtypes = [problem, ptr, ptr, cint]
+        lib.mfp_selective_attention_backward.argtypes = [problem, ptr, ptr, ptr, i64, i64, ptr,
+                                                         i64, i64, ptr, cint]
         for fn in (lib.mfp_selective_attention_forward, lib.mfp_selective_attention_backward):
             fn.restype = cint
         _library = lib
@@ -145,43 +143,82 @@ def unavailable() -> str | None:
     return _failure
 
 
-def active(x: Tensor) -> bool:
-    """Whether `score_map` runs for the input `x`: eager CPU fp32 inference with the kernel
-    built. Cheap tests first; the build happens on the first call that passes them."""
-    return (_enabled and not torch.is_grad_enabled() and x.device.type == "cpu"
-            and x.dtype == torch.float32 and not torch.jit.is_tracing()
-            and not torch.jit.is_scripting() and not torch.compiler.is_compiling()
-            and not torch.compiler.is_exporting() and not torch.is_autocast_enabled("cpu")
-            and _load() is not None)
+def eligible(x: Tensor) -> bool:
+    """Whether `score_map` can run for the input `x`: eager CPU fp32 (inference or training)
+    with the kernel built. Cheap tests first; the build happens on the first call that passes
+    them."""
+    return (_enabled and x.device.type == "cpu" and x.dtype == torch.float32
+            and not torch.jit.is_tracing() and not torch.jit.is_scripting()
+            and not torch.compiler.is_compiling() and not torch.compiler.is_exporting()
+            and not torch.is_autocast_enabled("cpu") and _load() is not None)
 
 
-def trainable(x: Tensor) -> bool:
-    """Whether `score_map` runs for `x` where autograd records: eager CPU fp32 training (its
-    backward is the kernel's too), outside tracing, compiling, exporting and autocast."""
-    return (_enabled and torch.is_grad_enabled() and x.device.type == "cpu"
-            and x.dtype == torch.float32 and not torch.jit.is_tracing()
-            and not torch.jit.is_scripting() and not torch.compiler.is_compiling()
-            and not torch.compiler.is_exporting() and not torch.is_autocast_enabled("cpu")
-            and _load() is not None)
+class _Problem(ctypes.Structure):
+    """The kernel's `Problem` (selective_kernel.c), field for field; the last five are derived
+    there."""
+
+    _fields_ = [(name, ctypes.c_int64) for name in
+                ("batch", "len_q", "len_k", "heads", "head_dim", "gate_hidden")] + [
+        ("query", ctypes.c_void_p)] + [(name, ctypes.c_int64) for name in
+                                       ("q_batch", "q_row", "q_col", "u_col")] + [
+        ("context", ctypes.c_void_p)] + [(name, ctypes.c_int64) for name in
+                                         ("c_batch", "c_row", "k_col", "v_col", "g_col")] + [
+        ("bias", ctypes.c_void_p)] + [(name, ctypes.c_int64) for name in
+                                      ("m_batch", "m_row", "m_key")] + [
+        ("mode", ctypes.c_int32), ("scale", ctypes.c_float), ("gate_w", ctypes.c_void_p),
+        ("gate_b", ctypes.c_void_p), ("mix", ctypes.c_void_p), ("dropout", ctypes.c_float),
+        ("seed", ctypes.c_uint64)] + [(name, ctypes.c_int64) for name in
+                                      ("kp", "chunks", "dp", "dchunks", "width")]
 
 
 def _pointer(t: Tensor | None) -> int:
     return 0 if t is None else t.data_ptr()
 
 
-def _problem(query: Tensor, q_col: int, u_col: int, context: Tensor, k_col: int, v_col: int,
-             g_col: int, bias: Tensor, heads: int, head_dim: int, gate_hidden: int, mode: str,
-             scale: float, gate_weight: Tensor | None, gate_bias: Tensor | None,
-             mix: Tensor | None) -> list:
-    """The arguments every entry point of the kernel starts with."""
+class _Spec(NamedTuple):
+    """What a call passes besides its tensors: the column layout, the heads, the mode."""
+
+    q_col: int
+    u_col: int
+    k_col: int
+    v_col: int
+    g_col: int
+    heads: int
+    head_dim: int
+    gate_hidden: int
+    mode: str
+    scale: float
+    dropout: float
+
+
+def _problem(query: Tensor, context: Tensor, bias: Tensor, gate_weight: Tensor | None,
+             gate_bias: Tensor | None, mix: Tensor | None, spec: _Spec, seed: int) -> _Problem:
+    """The kernel's problem for these tensors and `spec`."""
+    (q_col, u_col, k_col, v_col, g_col, heads, head_dim, gate_hidden, mode, scale,
+     dropout) = spec
     if query.stride(2) != 1 or context.stride(2) != 1 or bias.dtype != torch.float32:
         raise ValueError("score_map needs fp32 inputs with unit stride along the channels")
-    m_row = bias.stride(2) if bias.shape[2] > 1 else 0
-    return [query.shape[0], query.shape[1], context.shape[1], heads, head_dim, gate_hidden,
-            query.data_ptr(), query.stride(0), query.stride(1), q_col, u_col,
-            context.data_ptr(), context.stride(0), context.stride(1), k_col, v_col, g_col,
-            bias.data_ptr(), bias.stride(0), m_row, bias.stride(3),
-            MODES[mode], scale, _pointer(gate_weight), _pointer(gate_bias), _pointer(mix)]
+    return _Problem(
+        query.shape[0], query.shape[1], context.shape[1], heads, head_dim, gate_hidden,
+        query.data_ptr(), query.stride(0), query.stride(1), q_col, u_col,
+        context.data_ptr(), context.stride(0), context.stride(1), k_col, v_col, g_col,
+        bias.data_ptr(), bias.stride(0), bias.stride(2) if bias.shape[2] > 1 else 0,
+        bias.stride(3), MODES[mode], scale, _pointer(gate_weight), _pointer(gate_bias),
+        _pointer(mix), dropout, seed)
+
+
+def _dropout_seed(dropout: float) -> int:
+    """The dropout mask's seed, drawn from torch's generator, so seeding and checkpoint
+    recomputes replay the mask (0 without dropout: nothing is drawn)."""
+    return int(torch.randint(0, 2**62, (1,)).item()) if dropout > 0.0 else 0
+
+
+def _forward(problem: _Problem, out: Tensor, stats: Tensor | None) -> Tensor:
+    """Runs the kernel's forward into `out` (and the rows' softmax statistics into `stats`)."""
+    if _library.mfp_selective_attention_forward(
+            ctypes.byref(problem), out.data_ptr(), _pointer(stats), torch.get_num_threads()):
+        raise MemoryError("the selective-attention kernel could not allocate its scratch")
+    return out
 
 
 class _ScoreMap(torch.autograd.Function):
@@ -192,19 +229,11 @@ class _ScoreMap(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, query, context, bias, gate_weight, gate_bias, mix, spec):
-        (q_col, u_col, k_col, v_col, g_col, heads, head_dim, gate_hidden, mode, scale,
-         dropout) = spec
-        args = _problem(query, q_col, u_col, context, k_col, v_col, g_col, bias, heads,
-                        head_dim, gate_hidden, mode, scale, gate_weight, gate_bias, mix)
         b, l_q = query.shape[0], query.shape[1]
-        out = query.new_empty(b, l_q, heads * head_dim)
-        stats = query.new_empty(b, heads, l_q, 2)
-        # drawn from torch's generator, so seeding and checkpoint recomputes replay the mask
-        seed = int(torch.randint(0, 2**62, (1,)).item()) if dropout > 0.0 else 0
-        threads = torch.get_num_threads()
-        if _library.mfp_selective_attention_forward(*args, dropout, seed, out.data_ptr(),
-                                                    stats.data_ptr(), threads):
-            raise MemoryError("the selective-attention kernel could not allocate its scratch")
+        seed = _dropout_seed(spec.dropout)
+        stats = query.new_empty(b, spec.heads, l_q, 2)
+        out = _forward(_problem(query, context, bias, gate_weight, gate_bias, mix, spec, seed),
+                       query.new_empty(b, l_q, spec.heads * spec.head_dim), stats)
         ctx.save_for_backward(query, context, bias, gate_weight, gate_bias, mix, stats)
         ctx.spec, ctx.seed, ctx.same = spec, seed, context is query
         return out
@@ -212,10 +241,8 @@ class _ScoreMap(torch.autograd.Function):
     @staticmethod
     def backward(ctx, grad_out):
         query, context, bias, gate_weight, gate_bias, mix, stats = ctx.saved_tensors
-        (q_col, u_col, k_col, v_col, g_col, heads, head_dim, gate_hidden, mode, scale,
-         dropout) = ctx.spec
-        args = _problem(query, q_col, u_col, context, k_col, v_col, g_col, bias, heads,
-                        head_dim, gate_hidden, mode, scale, gate_weight, gate_bias, mix)
+        gate_hidden, mode = ctx.spec.gate_hidden, ctx.spec.mode
+        problem = _problem(query, context, bias, gate_weight, gate_bias, mix, ctx.spec, ctx.seed)
         grad_out = grad_out.contiguous()
         grad_query = torch.zeros_like(query, memory_format=torch.contiguous_format)
         # self-attention: one buffer (q, u and k, v, g are different columns of it)
@@ -224,7 +251,7 @@ class _ScoreMap(torch.autograd.Function):
         threads = torch.get_num_threads()
         partials = query.new_zeros(threads, gate_hidden + 2)
         if _library.mfp_selective_attention_backward(
-                *args, dropout, ctx.seed, stats.data_ptr(), grad_out.data_ptr(),
+                ctypes.byref(problem), stats.data_ptr(), grad_out.data_ptr(),
                 grad_query.data_ptr(), grad_query.stride(0), grad_query.stride(1),
                 grad_context.data_ptr(), grad_context.stride(0), grad_context.stride(1),
                 partials.data_ptr(), threads):
@@ -255,14 +282,11 @@ def score_map(query: Tensor, q_col: int, u_col: int, context: Tensor, k_col: int
     where a key is allowed, -inf where not. gate_weight [1, H] and gate_bias [1] (selective) or
     mix, the dense weight w_1 (weighted), as tensors (read in place, no host copy).
     """
+    spec = _Spec(q_col, u_col, k_col, v_col, g_col, heads, head_dim, gate_hidden, mode,
+                 float(scale), float(dropout))
     if torch.is_grad_enabled():
-        spec = (q_col, u_col, k_col, v_col, g_col, heads, head_dim, gate_hidden, mode,
-                float(scale), float(dropout))
         return _ScoreMap.apply(query, context, bias, gate_weight, gate_bias, mix, spec)
-    args = _problem(query, q_col, u_col, context, k_col, v_col, g_col, bias, heads, head_dim,
-                    gate_hidden, mode, scale, gate_weight, gate_bias, mix)
-    out = query.new_empty(query.shape[0], query.shape[1], heads * head_dim)
-    if _library.mfp_selective_attention_forward(*args, 0.0, 0, out.data_ptr(), 0,
-                                                torch.get_num_threads()):
-        raise MemoryError("the selective-attention kernel could not allocate its scratch")
-    return out
+    problem = _problem(query, context, bias, gate_weight, gate_bias, mix, spec,
+                       _dropout_seed(dropout))
+    return _forward(problem,
+                    query.new_empty(query.shape[0], query.shape[1], heads * head_dim), None)

@@ -196,7 +196,7 @@ class MFPNet(nn.Module):
         # a key, the target (agent 0 of every scene is real), so no row needs zeroing; the
         # per-head copy only where the composed score map will read it
         mask = build_attention_mask(agent_mask, nonempty=True,
-                                    heads=None if native.active(nodes) else self.heads)
+                                    heads=None if native.eligible(nodes) else self.heads)
         nodes = self.social(nodes, agent_mask, mask)
         out = self.head(self.modes(nodes, agent_mask, anchor=nodes[:, 0], mask=mask))
         if self.cv_anchor:

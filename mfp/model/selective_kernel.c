@@ -106,6 +106,9 @@ static inline vu hash32(vu x) {
     return x;
 }
 
+/* The problem, as native._Problem passes it (field for field): shapes, both inputs' layouts
+ * (batch and row strides, column offsets), the mask's strides, the mode and its parameters,
+ * the dropout and its seed; the last five fields are derived here (`derive`). */
 typedef struct {
     int64_t batch, len_q, len_k, heads, head_dim, gate_hidden;
     const float *query;
@@ -114,7 +117,7 @@ typedef struct {
     int64_t c_batch, c_row, k_col, v_col, g_col;
     const float *bias;
     int64_t m_batch, m_row, m_key;
-    int mode;
+    int32_t mode;
     float scale;
     const float *gate_w, *gate_b, *mix;
     float dropout;
@@ -122,22 +125,13 @@ typedef struct {
     int64_t kp, chunks, dp, dchunks, width;
 } Problem;
 
-static Problem problem(
-    int64_t batch, int64_t len_q, int64_t len_k, int64_t heads, int64_t head_dim,
-    int64_t gate_hidden, const float *query, int64_t q_batch, int64_t q_row, int64_t q_col,
-    int64_t u_col, const float *context, int64_t c_batch, int64_t c_row, int64_t k_col,
-    int64_t v_col, int64_t g_col, const float *bias, int64_t m_batch, int64_t m_row,
-    int64_t m_key, int mode, float scale, const float *gate_w, const float *gate_b,
-    const float *mix, float dropout, uint64_t seed)
-{
-    Problem P = {batch, len_q, len_k, heads, head_dim, gate_hidden, query, q_batch, q_row,
-                 q_col, u_col, context, c_batch, c_row, k_col, v_col, g_col, bias, m_batch,
-                 m_row, m_key, mode, scale, gate_w, gate_b, mix, dropout, seed, 0, 0, 0, 0, 0};
-    P.kp = whole(len_k);            /* keys, padded to whole vectors */
+static Problem derive(const Problem *in) {
+    Problem P = *in;
+    P.kp = whole(P.len_k);          /* keys, padded to whole vectors */
     P.chunks = P.kp / LANES;
-    P.dp = whole(head_dim);         /* channels, likewise */
+    P.dp = whole(P.head_dim);       /* channels, likewise */
     P.dchunks = P.dp / LANES;
-    P.width = heads * head_dim;
+    P.width = P.heads * P.head_dim;
     return P;
 }
 
@@ -151,37 +145,41 @@ typedef struct {
     float *dparams, *scores, *dense, *relu, *weights, *w, *factor, *dscores, *row, *urow;
 } Scratch;
 
-static int64_t scratch_floats(const Problem *P) {
-    const int64_t kp = P->kp, dp = P->dp, H = P->gate_hidden, hp = whole(H);
-    return whole(P->width * kp) + 2 * whole(P->heads * P->len_k * dp) + whole(P->width * kp)
-           + whole(H * kp) + 2 * P->len_k * hp + 2 * whole(P->len_q * kp) + 3 * hp
-           + 2 * LANES + 7 * kp + dp;
+/* Lays the scratch out from `buf` (NULL: only counts) and returns its size in floats; every
+ * region starts on a whole vector. The forward's regions come first, zeroed per scene as one
+ * block, then what only the backward reads. */
+static int64_t carve(float *buf, const Problem *P, Scratch *S) {
+    const int64_t kp = P->kp, dp = P->dp, hp = whole(P->gate_hidden);
+    int64_t at = 0;
+#define TAKE(field, n) (S->field = buf != NULL ? buf + at : NULL, at += whole(n))
+    TAKE(keys_t, P->width * kp);
+    TAKE(values, P->heads * P->len_k * dp);
+    TAKE(gate_t, P->gate_hidden * kp);
+    TAKE(keys, P->heads * P->len_k * dp);
+    TAKE(values_t, P->width * kp);
+    TAKE(gate_rows, P->len_k * hp);
+    TAKE(dgate_rows, P->len_k * hp);
+    TAKE(gate, P->len_q * kp);
+    TAKE(dgate, P->len_q * kp);
+    TAKE(dparams, 2 * hp + 2 * LANES);
+    TAKE(urow, hp);
+    TAKE(scores, kp);
+    TAKE(dense, kp);
+    TAKE(relu, kp);
+    TAKE(weights, kp);
+    TAKE(w, kp);
+    TAKE(factor, kp);
+    TAKE(dscores, kp);
+    TAKE(row, dp);
+#undef TAKE
+    return at;
 }
 
-static Scratch carve(float *buf, const Problem *P) {
-    const int64_t kp = P->kp, dp = P->dp, H = P->gate_hidden;
-    Scratch S;
-    /* what the forward reads first (zeroed per scene), then what only the backward reads */
-    S.keys_t = buf;                                       buf += whole(P->width * kp);
-    S.values = buf;                                       buf += whole(P->heads * P->len_k * dp);
-    S.gate_t = buf;                                       buf += whole(H * kp);
-    S.keys = buf;                                         buf += whole(P->heads * P->len_k * dp);
-    S.values_t = buf;                                     buf += whole(P->width * kp);
-    S.gate_rows = buf;                                    buf += P->len_k * whole(H);
-    S.dgate_rows = buf;                                   buf += P->len_k * whole(H);
-    S.gate = buf;                                         buf += whole(P->len_q * kp);
-    S.dgate = buf;                                        buf += whole(P->len_q * kp);
-    S.dparams = buf;                                      buf += 2 * whole(H) + 2 * LANES;
-    S.urow = buf;                                         buf += whole(H);
-    S.scores = buf;  buf += kp;
-    S.dense = buf;   buf += kp;
-    S.relu = buf;    buf += kp;
-    S.weights = buf; buf += kp;
-    S.w = buf;       buf += kp;
-    S.factor = buf;  buf += kp;
-    S.dscores = buf; buf += kp;
-    S.row = buf;
-    return S;
+/* One thread's scratch buffer (NULL if it cannot be had), laid out in S. */
+static float *scratch(const Problem *P, Scratch *S) {
+    float *buf = aligned_alloc(4 * LANES, sizeof(float) * (size_t)carve(NULL, P, S));
+    carve(buf, P, S);
+    return buf;
 }
 
 /* Scene b's keys (transposed; also as rows and the values transposed for backward), values and
@@ -308,8 +306,8 @@ static int forward(const Problem *P, float *out, float *stats, int threads) {
     #pragma omp parallel num_threads(threads) reduction(|:failed)
     {
         /* every thread reaches the loop (its barrier), with or without its buffer */
-        float *buf = aligned_alloc(4 * LANES, sizeof(float) * (size_t)scratch_floats(P));
-        Scratch S = carve(buf, P);
+        Scratch S;
+        float *buf = scratch(P, &S);
         if (buf != NULL)
             for (int64_t k = P->len_k; k < P->kp; ++k) S.scores[k] = -INFINITY;
         #pragma omp for schedule(static)
@@ -356,19 +354,8 @@ static int forward(const Problem *P, float *out, float *stats, int threads) {
 /* The forward: out [B, L_q, heads * d]; dropout p (0 in inference) on the weights, seeded;
  * stats (NULL in inference) [B, heads, L_q, 2]: each row's maximum score and softmax
  * normaliser, for the backward. Returns nonzero if a thread could not allocate its scratch. */
-int mfp_selective_attention_forward(
-    int64_t batch, int64_t len_q, int64_t len_k, int64_t heads, int64_t head_dim,
-    int64_t gate_hidden,
-    const float *query, int64_t q_batch, int64_t q_row, int64_t q_col, int64_t u_col,
-    const float *context, int64_t c_batch, int64_t c_row, int64_t k_col, int64_t v_col,
-    int64_t g_col,
-    const float *bias, int64_t m_batch, int64_t m_row, int64_t m_key,
-    int mode, float scale, const float *gate_w, const float *gate_b, const float *mix,
-    float dropout, uint64_t seed, float *out, float *stats, int threads)
-{
-    Problem P = problem(batch, len_q, len_k, heads, head_dim, gate_hidden, query, q_batch, q_row,
-                        q_col, u_col, context, c_batch, c_row, k_col, v_col, g_col, bias,
-                        m_batch, m_row, m_key, mode, scale, gate_w, gate_b, mix, dropout, seed);
+int mfp_selective_attention_forward(const Problem *in, float *out, float *stats, int threads) {
+    const Problem P = derive(in);
     return forward(&P, out, stats, threads);
 }
 
@@ -378,27 +365,24 @@ int mfp_selective_attention_forward(
  * at k, v and g. grad_params [threads][H + 2]: per-thread sums of the gate output layer's
  * weight and bias gradients (selective) or of w_1's (weighted, at index H + 1). */
 int mfp_selective_attention_backward(
-    int64_t batch, int64_t len_q, int64_t len_k, int64_t heads, int64_t head_dim,
-    int64_t gate_hidden,
-    const float *query, int64_t q_batch, int64_t q_row, int64_t q_col, int64_t u_col,
-    const float *context, int64_t c_batch, int64_t c_row, int64_t k_col, int64_t v_col,
-    int64_t g_col,
-    const float *bias, int64_t m_batch, int64_t m_row, int64_t m_key,
-    int mode, float scale, const float *gate_w, const float *gate_b, const float *mix,
-    float dropout, uint64_t seed, const float *stats, const float *grad_out,
+    const Problem *in, const float *stats, const float *grad_out,
     float *grad_query, int64_t gq_batch, int64_t gq_row,
     float *grad_context, int64_t gc_batch, int64_t gc_row,
     float *grad_params, int threads)
 {
-    Problem P = problem(batch, len_q, len_k, heads, head_dim, gate_hidden, query, q_batch, q_row,
-                        q_col, u_col, context, c_batch, c_row, k_col, v_col, g_col, bias,
-                        m_batch, m_row, m_key, mode, scale, gate_w, gate_b, mix, dropout, seed);
-    const int64_t kp = P.kp, dp = P.dp, d = head_dim, H = gate_hidden, chunks = P.chunks;
+    const Problem P = derive(in);
+    const int64_t batch = P.batch, len_q = P.len_q, len_k = P.len_k, heads = P.heads;
+    const float *query = P.query;
+    const int64_t q_batch = P.q_batch, q_row = P.q_row, q_col = P.q_col, u_col = P.u_col;
+    const int64_t k_col = P.k_col, v_col = P.v_col, g_col = P.g_col;
+    const int mode = P.mode;
+    const float scale = P.scale, *gate_w = P.gate_w;
+    const int64_t kp = P.kp, dp = P.dp, d = P.head_dim, H = P.gate_hidden, chunks = P.chunks;
     int failed = 0;
     #pragma omp parallel num_threads(threads) reduction(|:failed)
     {
-        float *buf = aligned_alloc(4 * LANES, sizeof(float) * (size_t)scratch_floats(&P));
-        Scratch S = carve(buf, &P);
+        Scratch S;
+        float *buf = scratch(&P, &S);
         if (buf != NULL) {
             for (int64_t k = len_k; k < kp; ++k) S.scores[k] = -INFINITY;
             memset(S.dparams, 0, sizeof(float) * (size_t)(2 * whole(H) + 2 * LANES));

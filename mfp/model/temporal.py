@@ -82,7 +82,7 @@ class TemporalBranch(nn.Module):
 
     def _mask(self, key_valid: Tensor, zero_empty: bool, tokens: Tensor) -> AttentionMask:
         # the per-head copy only where the composed score map will read it
-        heads = None if native.active(tokens) else self.mask_heads
+        heads = None if native.eligible(tokens) else self.mask_heads
         return build_attention_mask(key_valid, causal=True, zero_empty=zero_empty, heads=heads)
 
     def encode(self, tokens: Tensor, valid: Tensor) -> Tensor:

@@ -134,7 +134,7 @@ def test_without_a_compiler_the_composed_path_runs(monkeypatch, tmp_path, caplog
     attn = layer("selective", 64, 4, 16)
     x = torch.randn(2, 9, 64)
     with torch.inference_mode():
-        assert not native.active(x)
+        assert not native.eligible(x)
         out = attn(x, x, build_attention_mask(torch.ones(2, 9, dtype=torch.bool), heads=4))
     assert torch.isfinite(out).all() and not list(tmp_path.iterdir())
 

@@ -1,4 +1,4 @@
-/* The score map of mfp's selective attention in one pass, for CPU inference
+/* The score map of mfp's selective attention in one pass, for CPU inference and training
  * (mfp/model/native.py compiles and calls it; mfp/model/attention.py defines the function).
  *
  * For every scene row b, query a and head h, with S = scale * q k^T + bias (bias 0 where the

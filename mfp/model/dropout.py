@@ -1,19 +1,26 @@
-"""Dropout whose Bernoulli mask costs a quarter of a random draw per element on CPU.
+"""Dropout with the distribution of `F.dropout` at a fraction of its CPU cost.
 
-`dropout(x, p, training)` has the distribution of `F.dropout`: each element is zeroed with
-probability p and the others scaled by 1 / (1 - p), independently. PyTorch's CPU dropout draws
-one random number per element (`bernoulli_`), ~8-10 ns an element on the 2-core AMD EPYC
-measured: in a training step at batch 64 its 32 calls (four per attention block: the attention
-map, the FFN's 4D-wide hidden tensor and both residual branches) take about a quarter of the
-step. Here each 64-bit draw of the same generator (`random_` on int64, 63 random bits) is cut
-into four 15-bit uniforms, and an element is dropped when its uniform falls below
-round(p * 2^15): the drop probability is p rounded to a multiple of 2^-15 (0.1 -> 0.100006).
-The draws come from torch's default generator, so seeding (`seed_everything`) and activation
-checkpointing (which saves and restores the generator state) replay the same masks.
+`dropout(x, p, training)` zeroes each element with probability p and scales the others by
+1 / (1 - p), independently; `add_dropout(base, x, p, training)` is `base + dropout(x, ...)`, the
+residual connection of a transformer block. PyTorch's CPU dropout draws one random number per
+element (`bernoulli_`, ~8-10 ns an element on the 2-core AMD EPYC measured), and in a training
+step at batch 64 its 32 calls (four per attention block: the attention map, the FFN's 4D-wide
+hidden tensor and both residual branches) took about a quarter of the step. Two faster paths:
 
-Autograd keeps the boolean mask (one byte per element; `F.dropout` on CPU keeps a float one)
-and the backward pass is the same masked scaling of the gradient. Off CPU, or while tracing,
-compiling or exporting, `F.dropout` runs (those paths fuse or own their random numbers).
+- **The kernel** (`dropout_kernel.c`, built with the other kernels by `mfp.model.native`; eager
+  CPU fp32 wherever `native.eligible` holds): the mask is a hash of a seed and each element's
+  index, computed where it is used. The forward (with the residual add) and the backward are
+  one pass each, and autograd saves only the seed. Each kept element's drop decision uses 24
+  uniform bits (p resolved to 2^-24).
+- **Composed** (CPU without the kernel): each 64-bit draw of torch's generator (`random_` on
+  int64, 63 random bits) is cut into four 15-bit uniforms, and an element is dropped when its
+  uniform falls below round(p * 2^15) (p resolved to 2^-15: 0.1 -> 0.100006). Autograd keeps
+  the boolean mask (one byte per element; `F.dropout` on CPU keeps a float one).
+
+Both draw from torch's default generator (the kernel its seed), so seeding (`seed_everything`)
+and activation checkpointing (which saves and restores the generator state) replay the same
+masks. Off CPU, or while tracing, compiling or exporting, `F.dropout` runs (those paths fuse or
+own their random numbers).
 """
 
 from __future__ import annotations
@@ -23,6 +30,8 @@ import math
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+
+from mfp.model import native
 
 _BITS = 15  # bits per uniform: four of them in each 63-bit draw
 _LEVELS = 1 << _BITS
@@ -58,6 +67,26 @@ class _Dropout(torch.autograd.Function):
         return grad * _factor(keep, ctx.scale, grad.dtype), None
 
 
+class _HashedDropout(torch.autograd.Function):
+    """`base + dropout(x)` (or `dropout(x)` without `base`) by the kernel; autograd saves the
+    seed, and the backward is the same kernel on the gradient."""
+
+    @staticmethod
+    def forward(ctx, x: Tensor, base: Tensor | None, p: float) -> Tensor:
+        seed = native.dropout_seed(p)
+        x = x.contiguous()
+        base = None if base is None else base.contiguous()
+        out = torch.empty_like(x, memory_format=torch.contiguous_format)
+        ctx.p, ctx.seed, ctx.has_base = p, seed, base is not None
+        return native.dropout_into(out, x, base, p, seed)
+
+    @staticmethod
+    def backward(ctx, grad: Tensor) -> tuple[Tensor, Tensor | None, None]:
+        grad = grad.contiguous()
+        grad_x = native.dropout_into(torch.empty_like(grad), grad, None, ctx.p, ctx.seed)
+        return grad_x, grad if ctx.has_base else None, None
+
+
 def _fast_path(x: Tensor) -> bool:
     return (x.device.type == "cpu" and x.is_floating_point() and not torch.jit.is_tracing()
             and not torch.jit.is_scripting() and not torch.compiler.is_compiling()
@@ -70,7 +99,18 @@ def dropout(x: Tensor, p: float, training: bool = True) -> Tensor:
         return x
     if p == 1.0 or not _fast_path(x):
         return F.dropout(x, p, training)
+    if native.eligible(x):
+        return _HashedDropout.apply(x, None, p)
     return _Dropout.apply(x, p)  # without autograd recording, just its forward
+
+
+def add_dropout(base: Tensor, x: Tensor, p: float, training: bool = True) -> Tensor:
+    """`base + dropout(x, p, training)`: with the kernel, one pass (and one in backward);
+    `base` and `x` of one shape."""
+    if (training and 0.0 < p < 1.0 and base.shape == x.shape and base.dtype == x.dtype
+            and _fast_path(x) and native.eligible(x)):
+        return _HashedDropout.apply(x, base, p)
+    return base + dropout(x, p, training)
 
 
 class Dropout(nn.Dropout):

@@ -13,7 +13,8 @@ LayerNorms so each side keeps its own statistics.
 
 Speed: the block calls its LayerNorms' and Linears' functions with their parameters (no module
 call per norm or layer; `mfp.model.fused.linear` fuses bias and GELU into large GEMMs at
-inference) and, in eval mode or without dropout, makes no dropout calls.
+inference), adds each residual branch in its dropout's pass (`add_dropout`) and, in eval mode
+or without dropout, makes no dropout calls.
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ import torch
 from torch import Tensor, nn
 
 from mfp.model.attention import AttentionMask, SelectiveAttention
-from mfp.model.dropout import Dropout
+from mfp.model.dropout import Dropout, add_dropout
 from mfp.model.fused import linear, weight_and_bias
 
 
@@ -93,7 +94,7 @@ class AttentionBlock(nn.Module):
         # eval mode (or p = 0) makes no dropout calls: identities that still cost a dispatch
         dropping = self.training and (self.drop.p > 0 or ffn_drop.p > 0)
         out = self.attn(q, kv, mask)
-        x = x + (self.drop(out) if dropping else out)
+        x = add_dropout(x, out, self.drop.p) if dropping else x + out
         h = linear(layer_norm(x, self.norm_ff), up, "gelu")
         out = linear(ffn_drop(h) if dropping else h, down)
-        return x + (self.drop(out) if dropping else out)
+        return add_dropout(x, out, self.drop.p) if dropping else x + out

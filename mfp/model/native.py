@@ -1,5 +1,6 @@
-"""The fused CPU kernel of selective attention's score map (`selective_kernel.c`), compiled on
-first use and called through ctypes.
+"""mfp's fused CPU kernels, compiled on first use and called through ctypes: selective
+attention's score map (`selective_kernel.c`, this module's `score_map`) and the hashed-mask
+dropout (`dropout_kernel.c`, called by `mfp.model.dropout`), one library.
 
 `score_map(...)` equals, to float rounding, the composed path of `SelectiveAttention` from the
 scaled, masked scores to the heads' merged values (softmax, ReLU^2, the pair gate, the mix and
@@ -51,7 +52,9 @@ from torch import Tensor
 
 log = logging.getLogger(__name__)
 
-SOURCE = Path(__file__).with_name("selective_kernel.c")
+SOURCES = tuple(Path(__file__).with_name(name) for name in ("selective_kernel.c",
+                                                             "dropout_kernel.c"))
+HEADERS = (Path(__file__).with_name("kernel_vectors.h"),)
 FLAGS = ("-O3", "-march=native", "-fopenmp", "-fPIC", "-shared")
 MODES = {"selective": 0, "weighted": 1, "sparse": 2}
 
@@ -83,12 +86,13 @@ def _compiler() -> str | None:
 
 
 def library_path(compiler: str) -> Path:
-    """Where the build for this source, compiler and CPU lives."""
-    key = hashlib.sha256(b"\0".join([SOURCE.read_bytes(), compiler.encode(),
+    """Where the build for these sources, compiler and CPU lives."""
+    key = hashlib.sha256(b"\0".join([*(f.read_bytes() for f in SOURCES + HEADERS),
+                                     compiler.encode(),
                                      " ".join(FLAGS).encode(),
                                      _cpu_identity().encode()])).hexdigest()[:16]
     root = Path(os.environ.get("MFP_KERNEL_CACHE", Path.home() / ".cache" / "mfp" / "kernels"))
-    return root / f"selective_kernel-{key}.so"
+    return root / f"mfp_kernels-{key}.so"
 
 
 def _build(compiler: str, target: Path) -> None:
@@ -96,7 +100,7 @@ def _build(compiler: str, target: Path) -> None:
     fd, tmp = tempfile.mkstemp(dir=target.parent, suffix=".so.tmp")
     os.close(fd)
     try:
-        result = subprocess.run([compiler, *FLAGS, str(SOURCE), "-o", tmp],
+        result = subprocess.run([compiler, *FLAGS, *map(str, SOURCES), "-o", tmp],
                                 capture_output=True, text=True, timeout=120)
         if result.returncode != 0:
             raise RuntimeError(f"{compiler} failed: {result.stderr.strip()[-500:]}")
@@ -119,7 +123,7 @@ def _load() -> ctypes.CDLL | None:
         if not path.exists():
             start = time.perf_counter()
             _build(compiler, path)
-            log.info("built mfp's fused selective-attention kernel in %.1f s: %s",
+            log.info("built mfp's fused CPU kernels in %.1f s: %s",
                      time.perf_counter() - start, path)
         lib = ctypes.CDLL(str(path))
         ptr, cint, i64 = ctypes.c_void_p, ctypes.c_int, ctypes.c_int64
@@ -127,13 +131,15 @@ def _load() -> ctypes.CDLL | None:
         lib.mfp_selective_attention_forward.argtypes = [problem, ptr, ptr, cint]
         lib.mfp_selective_attention_backward.argtypes = [problem, ptr, ptr, ptr, i64, i64, ptr,
                                                          i64, i64, ptr, cint]
-        for fn in (lib.mfp_selective_attention_forward, lib.mfp_selective_attention_backward):
+        lib.mfp_dropout.argtypes = [ptr, ptr, ptr, i64, ctypes.c_float, ctypes.c_uint64, cint]
+        for fn in (lib.mfp_selective_attention_forward, lib.mfp_selective_attention_backward,
+                   lib.mfp_dropout):
             fn.restype = cint
         _library = lib
     except (OSError, RuntimeError, subprocess.SubprocessError) as err:
         _failure = f"{type(err).__name__}: {err}"
-        log.warning("mfp's fused selective-attention kernel is unavailable (%s); the composed "
-                    "tensor operators run instead (same results, slower inference)", _failure)
+        log.warning("mfp's fused CPU kernels are unavailable (%s); the composed tensor "
+                    "operators run instead (same results, slower)", _failure)
     return _library
 
 
@@ -207,10 +213,19 @@ def _problem(query: Tensor, context: Tensor, bias: Tensor, gate_weight: Tensor |
         _pointer(mix), dropout, seed)
 
 
-def _dropout_seed(dropout: float) -> int:
-    """The dropout mask's seed, drawn from torch's generator, so seeding and checkpoint
+def dropout_seed(dropout: float) -> int:
+    """A hashed dropout mask's seed, drawn from torch's generator, so seeding and checkpoint
     recomputes replay the mask (0 without dropout: nothing is drawn)."""
     return int(torch.randint(0, 2**62, (1,)).item()) if dropout > 0.0 else 0
+
+
+def dropout_into(out: Tensor, x: Tensor, base: Tensor | None, p: float, seed: int) -> Tensor:
+    """`out = base + x * factor` (`x * factor` without `base`), the factor 1 / (1 - p) where
+    the hashed mask of `seed` keeps an element and 0 where it drops it (dropout_kernel.c);
+    `out`, `x` and `base` contiguous fp32 tensors of one size (`out` may be `x`)."""
+    _library.mfp_dropout(x.data_ptr(), _pointer(base), out.data_ptr(), x.numel(), p, seed,
+                         torch.get_num_threads())
+    return out
 
 
 def _forward(problem: _Problem, out: Tensor, stats: Tensor | None) -> Tensor:
@@ -230,7 +245,7 @@ class _ScoreMap(torch.autograd.Function):
     @staticmethod
     def forward(ctx, query, context, bias, gate_weight, gate_bias, mix, spec):
         b, l_q = query.shape[0], query.shape[1]
-        seed = _dropout_seed(spec.dropout)
+        seed = dropout_seed(spec.dropout)
         stats = query.new_empty(b, spec.heads, l_q, 2)
         out = _forward(_problem(query, context, bias, gate_weight, gate_bias, mix, spec, seed),
                        query.new_empty(b, l_q, spec.heads * spec.head_dim), stats)
@@ -287,6 +302,6 @@ def score_map(query: Tensor, q_col: int, u_col: int, context: Tensor, k_col: int
     if torch.is_grad_enabled():
         return _ScoreMap.apply(query, context, bias, gate_weight, gate_bias, mix, spec)
     problem = _problem(query, context, bias, gate_weight, gate_bias, mix, spec,
-                       _dropout_seed(dropout))
+                       dropout_seed(dropout))
     return _forward(problem,
                     query.new_empty(query.shape[0], query.shape[1], heads * head_dim), None)

@@ -39,14 +39,7 @@
 
 #include <omp.h>
 
-/* 16 fp32 lanes: one AVX-512 register (gcc splits it on narrower vector units) */
-#define LANES 16
-typedef float vf __attribute__((vector_size(4 * LANES)));
-typedef int32_t vi __attribute__((vector_size(4 * LANES)));
-
-static inline vf splat(float x) { return (vf){0} + x; }
-
-static inline vf keep_where(vf x, vi mask) { return (vf)((vi)x & mask); }
+#include "kernel_vectors.h"
 
 static inline vf vmax(vf a, vf b) {
     vi greater = a > b;
@@ -94,17 +87,6 @@ static inline vf vexp(vf x) {
 
 static inline int64_t whole(int64_t n) { return (n + LANES - 1) / LANES * LANES; }
 
-typedef uint32_t vu __attribute__((vector_size(4 * LANES)));
-
-/* a well-mixed 32-bit value per lane (the "lowbias32" integer hash) */
-static inline vu hash32(vu x) {
-    x ^= x >> 16;
-    x *= 0x7feb352du;
-    x ^= x >> 15;
-    x *= 0x846ca68bu;
-    x ^= x >> 16;
-    return x;
-}
 
 /* The problem, as native._Problem passes it (field for field): shapes, both inputs' layouts
  * (batch and row strides, column offsets), the mask's strides, the mode and its parameters,
@@ -284,19 +266,13 @@ static float row_weights(const Problem *P, const Scratch *S, int64_t b, int64_t 
  * dropout; 0 for padded keys), 16 keys per vector */
 static void row_factors(const Problem *P, const Scratch *S, int64_t b, int64_t h, int64_t a) {
     const uint64_t first = (uint64_t)(((b * P->heads + h) * P->len_q + a) * P->len_k);
-    const vu lane = {0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15};
-    const uint32_t seed_lo = (uint32_t)P->seed;
-    const uint32_t seed_hi = (uint32_t)(P->seed >> 32) ^ (uint32_t)(first >> 32);
+    const vu lane = LANE_INDEX;
     const float keep = P->dropout > 0.0f ? 1.0f / (1.0f - P->dropout) : 1.0f;
     for (int64_t ch = 0; ch < P->chunks; ++ch) {
         vi inside = (vi)(lane + (uint32_t)(ch * LANES)) < (int32_t)P->len_k;
         vf factor = splat(keep);
-        if (P->dropout > 0.0f) {
-            vu index = lane + (uint32_t)(first + (uint64_t)(ch * LANES));
-            vu bits = hash32(hash32(index ^ seed_lo) + seed_hi) >> 8;
-            vf uniform = __builtin_convertvector((vi)bits, vf) * 0x1p-24f;
-            factor = keep_where(factor, uniform >= P->dropout);
-        }
+        if (P->dropout > 0.0f)
+            factor = keep_where(factor, uniforms(P->seed, first + (uint64_t)(ch * LANES)) >= P->dropout);
         *(vf *)(S->factor + ch * LANES) = keep_where(factor, inside);
     }
 }

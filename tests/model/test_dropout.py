@@ -1,5 +1,6 @@
 """mfp.model.dropout: the distribution of `F.dropout` (drop rate, independence, scaling), its
-gradient, seeded reproducibility and replay under activation checkpointing."""
+gradient, seeded reproducibility and replay under activation checkpointing, on both paths (the
+hashed-mask kernel and the composed one), and the residual form `add_dropout`."""
 
 from __future__ import annotations
 
@@ -10,26 +11,49 @@ import torch
 import torch.nn.functional as F
 from torch.utils.checkpoint import checkpoint
 
-from mfp.model.dropout import Dropout, dropout, keep_mask
+from mfp.model import native
+from mfp.model.dropout import Dropout, add_dropout, dropout, keep_mask
+from tests.model.conftest import count_saved
+
+needs_kernel = pytest.mark.skipif(native.unavailable() is not None,
+                                  reason="mfp's C kernels could not be built here")
+
+
+@pytest.fixture(params=["kernel", "composed"], autouse=True)
+def path(request):
+    """Every test runs on the kernel's path and on the composed one."""
+    if request.param == "kernel" and native.unavailable() is not None:
+        pytest.skip("mfp's C kernels could not be built here")
+    previous = native.set_native(request.param == "kernel")
+    yield request.param
+    native.set_native(previous)
+
+
+def draw(shape, p: float) -> torch.Tensor:
+    """Where `dropout` keeps the elements of a ones tensor of `shape`, on the active path."""
+    return dropout(torch.ones(shape), p, training=True) != 0
 
 
 @pytest.mark.parametrize("p", [0.1, 0.5, 0.9])
 def test_drop_rate_is_p_in_every_slice_of_the_draws(p: float) -> None:
     torch.manual_seed(0)
-    n = 400_003  # not a multiple of 4: the last draw is cut
-    dropped = ~keep_mask((n,), p, torch.device("cpu"))
+    n = 400_003  # neither a multiple of 4 (the composed path's last draw is cut) nor of 16
+    # (the kernel's tail), and above the kernel's threshold for threads
+    assert keep_mask((n,), p, torch.device("cpu")).shape == (n,)
+    dropped = ~draw((n,), p)
     assert dropped.dtype == torch.bool and dropped.shape == (n,)
     # each element's rate, and the rate of each of the four 15-bit slices of a 64-bit draw
-    # (the highest slice has one bit fewer from the generator), within 5 binomial sigmas
-    for part in [dropped, *(dropped[k::4] for k in range(4))]:
+    # (the highest slice has one bit fewer from the generator) or of every fourth lane of the
+    # kernel's vectors and of its tail, within 5 binomial sigmas
+    for part in [dropped, *(dropped[k::4] for k in range(4)), dropped[-(n % 16):]]:
         sigma = math.sqrt(p * (1 - p) / part.numel())
         assert abs(part.float().mean().item() - p) < 5 * sigma
 
 
 def test_neighbouring_elements_are_independent() -> None:
     torch.manual_seed(1)
-    dropped = keep_mask((1_000_000,), 0.3, torch.device("cpu")).float()
-    for lag in (1, 2, 3, 4, 5, 8):
+    dropped = draw((1_000_000,), 0.3).float()
+    for lag in (1, 2, 3, 4, 5, 8, 16, 17):
         corr = torch.corrcoef(torch.stack([dropped[:-lag], dropped[lag:]]))[0, 1].item()
         assert abs(corr) < 5e-3, (lag, corr)
 
@@ -58,15 +82,18 @@ def test_gradient_is_the_masked_scaling() -> None:
     torch.testing.assert_close(x.grad, weight * kept / 0.6)
 
 
-def test_the_mean_of_many_masks_is_the_input() -> None:
-    """E[dropout(x)] = x, as for F.dropout."""
+def test_the_mean_of_many_masks_is_the_input_and_calls_are_independent() -> None:
+    """E[dropout(x)] = x, as for F.dropout; successive calls draw independent masks."""
     torch.manual_seed(4)
-    x = torch.randn(200)
-    mean = torch.stack([dropout(x, 0.2, training=True) for _ in range(4000)]).mean(0)
-    ours = (mean - x).abs().max().item()
-    ref = (torch.stack([F.dropout(x, 0.2, training=True) for _ in range(4000)]).mean(0)
-           - x).abs().max().item()
-    assert ours < 2 * ref + 1e-3
+    x, p, n = torch.randn(200), 0.2, 4000
+    outs = torch.stack([dropout(x, p, training=True) for _ in range(n)])
+    # each element's mean within 5 standard errors of the scaled Bernoulli's
+    sigma = x.abs() * math.sqrt(p / (1 - p) / n)
+    assert ((outs.mean(0) - x).abs() <= 5 * sigma + 1e-6).all()
+    kept = (outs != 0).float() - (1 - p)
+    corr = (kept[1:] * kept[:-1]).mean().item() / (p * (1 - p))
+    assert abs(corr) < 5 / math.sqrt(kept[1:].numel())
+    torch.testing.assert_close(F.dropout(x, p, training=False), x)  # the reference's identity
 
 
 def test_seeded_masks_repeat_and_checkpointing_replays_them() -> None:
@@ -92,3 +119,39 @@ def test_seeded_masks_repeat_and_checkpointing_replays_them() -> None:
         grads.append((out.detach(), inp.grad, layer.weight.grad.clone()))
     for got, want in zip(*grads, strict=True):
         torch.testing.assert_close(got, want)
+
+
+def test_add_dropout_is_the_residual_sum_and_its_gradients() -> None:
+    torch.manual_seed(7)
+    base = torch.randn(6, 33, 40, requires_grad=True)
+    x = torch.randn(6, 33, 40, requires_grad=True)
+    weight = torch.randn(6, 33, 40)
+    torch.manual_seed(8)
+    out = add_dropout(base, x, 0.3, training=True)
+    (out * weight).sum().backward()
+    branch = (out - base).detach()
+    kept = (branch.abs() > 1e-6).float()
+    torch.testing.assert_close(branch, x.detach() * kept / 0.7)
+    assert 0.25 < 1 - kept.mean().item() < 0.35
+    torch.testing.assert_close(base.grad, weight)
+    torch.testing.assert_close(x.grad, weight * kept / 0.7)
+    # the same mask as dropout with the same generator state
+    torch.manual_seed(8)
+    torch.testing.assert_close(dropout(x.detach(), 0.3, training=True), branch)
+    # identities outside training or at p = 0; a view of another layout is read as its values
+    torch.testing.assert_close(add_dropout(base, x, 0.3, training=False), base + x)
+    torch.testing.assert_close(add_dropout(base, x, 0.0, training=True), base + x)
+    torch.manual_seed(9)
+    strided = add_dropout(base.detach()[:, -1:], x.detach()[:, -1:], 0.3)
+    torch.manual_seed(9)
+    torch.testing.assert_close(strided, base.detach()[:, -1:].contiguous()
+                               + dropout(x.detach()[:, -1:].contiguous(), 0.3))
+
+
+@needs_kernel
+def test_the_kernel_saves_only_its_seed_for_backward(path: str) -> None:
+    x = torch.randn(64, 300, requires_grad=True)
+    base = torch.randn(64, 300)
+    saved = count_saved(lambda: add_dropout(base, x, 0.1).sum())
+    # the composed path keeps its one-byte mask (counted as elements); the kernel nothing
+    assert saved == (0 if path == "kernel" else x.numel())

@@ -57,18 +57,20 @@ VIEW_OPS = {"view", "_unsafe_view", "unsqueeze", "squeeze", "expand", "transpose
 
 
 def old_model(rev: str, into: Path):
-    """`mfp/model` at `rev` as the importable package `mfp_model_<rev>`."""
+    """`mfp/model` at `rev` as the importable package `mfp_model_<rev>`, with its C kernel
+    sources (which it compiles on first use)."""
     name = f"mfp_model_{re.sub(r'[^0-9A-Za-z]', '_', rev)}"
     files = subprocess.run(["git", "-C", str(ROOT), "ls-tree", "--name-only", rev, "mfp/model/"],
                            check=True, capture_output=True, text=True).stdout.split()
     package = into / name
     package.mkdir(parents=True, exist_ok=True)
     for path in files:
-        if not path.endswith(".py"):
+        if not path.endswith((".py", ".c", ".h")):
             continue
         text = subprocess.run(["git", "-C", str(ROOT), "show", f"{rev}:{path}"], check=True,
                               capture_output=True, text=True).stdout
-        text = re.sub(r"\bmfp\.model\b", name, text)
+        if path.endswith(".py"):
+            text = re.sub(r"\bmfp\.model\b", name, text)
         (package / Path(path).name).write_text(text)
     sys.path.insert(0, str(into))
     return importlib.import_module(name)

@@ -2,15 +2,17 @@
 
 `dropout(x, p, training)` zeroes each element with probability p and scales the others by
 1 / (1 - p), independently; `add_dropout(base, x, p, training)` is `base + dropout(x, ...)`, the
-residual connection of a transformer block. PyTorch's CPU dropout draws one random number per
+residual connection of a transformer block, and `gelu_dropout(x, p, training)` is
+`dropout(F.gelu(x), ...)`, the FFN's hidden layer. PyTorch's CPU dropout draws one random number per
 element (`bernoulli_`, ~8-10 ns an element on the 2-core AMD EPYC measured), and in a training
 step at batch 64 its 32 calls (four per attention block: the attention map, the FFN's 4D-wide
 hidden tensor and both residual branches) took about a quarter of the step. Two faster paths:
 
 - **The kernel** (`dropout_kernel.c`, built with the other kernels by `mfp.model.native`; eager
   CPU fp32 wherever `native.eligible` holds): the mask is a hash of a seed and each element's
-  index, computed where it is used. The forward (with the residual add) and the backward are
-  one pass each, and autograd saves only the seed. Each kept element's drop decision uses 24
+  index, computed where it is used. The forward (with the residual add, or the GELU before
+  it) and the backward are one pass each, and autograd saves only the seed (and GELU's
+  input, which `F.gelu` saves too). Each kept element's drop decision uses 24
   uniform bits (p resolved to 2^-24).
 - **Composed** (CPU without the kernel): each 64-bit draw of torch's generator (`random_` on
   int64, 63 random bits) is cut into four 15-bit uniforms, and an element is dropped when its
@@ -87,6 +89,26 @@ class _HashedDropout(torch.autograd.Function):
         return grad_x, grad if ctx.has_base else None, None
 
 
+class _GeluDropout(torch.autograd.Function):
+    """`dropout(GELU(x))` by the kernel; autograd saves GELU's input (as `F.gelu` does) and the
+    seed."""
+
+    @staticmethod
+    def forward(ctx, x: Tensor, p: float) -> Tensor:
+        seed = native.dropout_seed(p)
+        x = x.contiguous()
+        ctx.save_for_backward(x)
+        ctx.p, ctx.seed = p, seed
+        return native.gelu_dropout_into(torch.empty_like(x), x, p, seed)
+
+    @staticmethod
+    def backward(ctx, grad: Tensor) -> tuple[Tensor, None]:
+        (x,) = ctx.saved_tensors
+        grad = grad.contiguous()
+        return native.gelu_dropout_backward_into(torch.empty_like(x), x, grad, ctx.p,
+                                                 ctx.seed), None
+
+
 def _fast_path(x: Tensor) -> bool:
     return (x.device.type == "cpu" and x.is_floating_point() and not torch.jit.is_tracing()
             and not torch.jit.is_scripting() and not torch.compiler.is_compiling()
@@ -111,6 +133,15 @@ def add_dropout(base: Tensor, x: Tensor, p: float, training: bool = True) -> Ten
             and _fast_path(x) and native.eligible(x)):
         return _HashedDropout.apply(x, base, p)
     return base + dropout(x, p, training)
+
+
+def gelu_dropout(x: Tensor, p: float, training: bool = True) -> Tensor:
+    """`dropout(F.gelu(x), p, training)` (exact GELU): with the kernel, one pass (and one in
+    backward), GELU and its slope to an absolute error of ~2e-7 max(1, |x|), as accurate as
+    `F.gelu` in float32."""
+    if training and 0.0 < p < 1.0 and _fast_path(x) and native.eligible(x):
+        return _GeluDropout.apply(x, p)
+    return dropout(F.gelu(x), p, training)
 
 
 class Dropout(nn.Dropout):

@@ -19,6 +19,25 @@ static inline vf splat(float x) { return (vf){0} + x; }
 
 static inline vf keep_where(vf x, vi mask) { return (vf)((vi)x & mask); }
 
+/* e^x lane by lane, x clamped to [-87.3, 88.3]: Cephes' single-precision polynomial (relative
+ * error about 1e-7); n = round(x / ln 2) by the 1.5 * 2^23 trick, 2^n built in the exponent. */
+static inline vf vexp(vf x) {
+    const vf lo = splat(-87.3f), hi = splat(88.3f), magic = splat(12582912.0f);
+    x = keep_where(x, x > lo) + keep_where(lo, x <= lo);
+    x = keep_where(x, x < hi) + keep_where(hi, x >= hi);
+    vf n = (x * 1.44269504088896341f + magic) - magic;
+    vf r = x - n * 0.693359375f + n * 2.12194440e-4f;
+    vf p = splat(1.9875691500e-4f);
+    p = p * r + 1.3981999507e-3f;
+    p = p * r + 8.3334519073e-3f;
+    p = p * r + 4.1665795894e-2f;
+    p = p * r + 1.6666665459e-1f;
+    p = p * r + 5.0000001201e-1f;
+    p = p * r * r + r + 1.0f;
+    vi bits = (__builtin_convertvector(n, vi) + 127) << 23;
+    return p * (vf)bits;
+}
+
 /* a well-mixed 32-bit value per lane (the "lowbias32" integer hash) */
 static inline vu hash32(vu x) {
     x ^= x >> 16;

@@ -13,8 +13,9 @@ LayerNorms so each side keeps its own statistics.
 
 Speed: the block calls its LayerNorms' and Linears' functions with their parameters (no module
 call per norm or layer; `mfp.model.fused.linear` fuses bias and GELU into large GEMMs at
-inference), adds each residual branch in its dropout's pass (`add_dropout`) and, in eval mode
-or without dropout, makes no dropout calls.
+inference), applies the FFN's GELU and each residual add in the pass of the dropout next to
+them in training (`gelu_dropout`, `add_dropout`) and, in eval mode or without dropout, makes no
+dropout calls.
 """
 
 from __future__ import annotations
@@ -23,7 +24,7 @@ import torch
 from torch import Tensor, nn
 
 from mfp.model.attention import AttentionMask, SelectiveAttention
-from mfp.model.dropout import Dropout, add_dropout
+from mfp.model.dropout import Dropout, add_dropout, gelu_dropout
 from mfp.model.fused import linear, weight_and_bias
 
 
@@ -95,6 +96,7 @@ class AttentionBlock(nn.Module):
         dropping = self.training and (self.drop.p > 0 or ffn_drop.p > 0)
         out = self.attn(q, kv, mask)
         x = add_dropout(x, out, self.drop.p) if dropping else x + out
-        h = linear(layer_norm(x, self.norm_ff), up, "gelu")
-        out = linear(ffn_drop(h) if dropping else h, down)
+        h = layer_norm(x, self.norm_ff)
+        h = gelu_dropout(linear(h, up), ffn_drop.p) if dropping else linear(h, up, "gelu")
+        out = linear(h, down)
         return add_dropout(x, out, self.drop.p) if dropping else x + out

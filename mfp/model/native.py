@@ -131,9 +131,12 @@ def _load() -> ctypes.CDLL | None:
         lib.mfp_selective_attention_forward.argtypes = [problem, ptr, ptr, cint]
         lib.mfp_selective_attention_backward.argtypes = [problem, ptr, ptr, ptr, i64, i64, ptr,
                                                          i64, i64, ptr, cint]
-        lib.mfp_dropout.argtypes = [ptr, ptr, ptr, i64, ctypes.c_float, ctypes.c_uint64, cint]
+        f32, u64 = ctypes.c_float, ctypes.c_uint64
+        lib.mfp_dropout.argtypes = [ptr, ptr, ptr, i64, f32, u64, cint]
+        lib.mfp_gelu_dropout.argtypes = [ptr, ptr, i64, f32, u64, cint]
+        lib.mfp_gelu_dropout_backward.argtypes = [ptr, ptr, ptr, i64, f32, u64, cint]
         for fn in (lib.mfp_selective_attention_forward, lib.mfp_selective_attention_backward,
-                   lib.mfp_dropout):
+                   lib.mfp_dropout, lib.mfp_gelu_dropout, lib.mfp_gelu_dropout_backward):
             fn.restype = cint
         _library = lib
     except (OSError, RuntimeError, subprocess.SubprocessError) as err:
@@ -226,6 +229,23 @@ def dropout_into(out: Tensor, x: Tensor, base: Tensor | None, p: float, seed: in
     _library.mfp_dropout(x.data_ptr(), _pointer(base), out.data_ptr(), x.numel(), p, seed,
                          torch.get_num_threads())
     return out
+
+
+def gelu_dropout_into(out: Tensor, x: Tensor, p: float, seed: int) -> Tensor:
+    """`out = GELU(x) * factor` (exact GELU, the factor as in `dropout_into`); `out` and `x`
+    contiguous fp32 of one size."""
+    _library.mfp_gelu_dropout(x.data_ptr(), out.data_ptr(), x.numel(), p, seed,
+                              torch.get_num_threads())
+    return out
+
+
+def gelu_dropout_backward_into(grad_x: Tensor, x: Tensor, grad: Tensor, p: float,
+                               seed: int) -> Tensor:
+    """`grad_x = grad * factor * GELU'(x)`, the gradient of `gelu_dropout_into` with the same
+    `p` and `seed`; all contiguous fp32 of one size."""
+    _library.mfp_gelu_dropout_backward(x.data_ptr(), grad.data_ptr(), grad_x.data_ptr(),
+                                       x.numel(), p, seed, torch.get_num_threads())
+    return grad_x
 
 
 def _forward(problem: _Problem, out: Tensor, stats: Tensor | None) -> Tensor:

@@ -12,7 +12,7 @@ import torch.nn.functional as F
 from torch.utils.checkpoint import checkpoint
 
 from mfp.model import native
-from mfp.model.dropout import Dropout, add_dropout, dropout, keep_mask
+from mfp.model.dropout import Dropout, add_dropout, dropout, gelu_dropout, keep_mask
 from tests.model.conftest import count_saved
 
 needs_kernel = pytest.mark.skipif(native.unavailable() is not None,
@@ -155,3 +155,50 @@ def test_the_kernel_saves_only_its_seed_for_backward(path: str) -> None:
     saved = count_saved(lambda: add_dropout(base, x, 0.1).sum())
     # the composed path keeps its one-byte mask (counted as elements); the kernel nothing
     assert saved == (0 if path == "kernel" else x.numel())
+
+
+def test_gelu_dropout_is_the_dropout_of_the_exact_gelu_and_its_gradient() -> None:
+    torch.manual_seed(10)
+    x = (torch.randn(4, 37, 129) * 3).requires_grad_()
+    weight = torch.randn(4, 37, 129)
+    torch.manual_seed(11)
+    out = gelu_dropout(x, 0.2, training=True)
+    (out * weight).sum().backward()
+    torch.manual_seed(11)  # the same generator state draws the same mask as dropout
+    kept = dropout(torch.ones_like(x), 0.2, training=True) != 0
+    assert 0.15 < 1 - kept.float().mean().item() < 0.25
+    ref, slope = exact_gelu(x.detach())
+    scale = kept.double() / 0.8
+    torch.testing.assert_close(out.double(), ref * scale, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(x.grad.double(), weight.double() * scale * slope, rtol=1e-5,
+                               atol=1e-5)
+    assert (out[~kept] == 0).all() and (x.grad[~kept] == 0).all()
+    # outside training: the plain GELU
+    torch.testing.assert_close(gelu_dropout(x, 0.2, training=False), F.gelu(x))
+
+
+def exact_gelu(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """GELU(x) = x Phi(x) and its derivative Phi(x) + x phi(x) in float64, Phi from erfc: the
+    form without cancellation (`F.gelu`'s 0.5 x (1 + erf(x / sqrt 2)) loses the negative tail,
+    even in float64 below x ~ -8)."""
+    x = x.double()
+    cdf = 0.5 * torch.special.erfc(-x / math.sqrt(2))
+    return x * cdf, cdf + x * torch.exp(-0.5 * x * x) / math.sqrt(2 * math.pi)
+
+
+def test_gelu_dropout_matches_the_exact_gelu_over_the_whole_range(path: str) -> None:
+    """GELU to float32's absolute accuracy from -13 to 13, where GELU(x) = x once Phi rounds
+    to 1 and ~0 in the negative tail (`F.gelu` gives exactly 0 below x ~ -5.5)."""
+    x = torch.linspace(-13.0, 13.0, 200_001).requires_grad_()
+    out = gelu_dropout(x, 1e-7, training=True)  # p that drops (almost surely) nothing
+    out.sum().backward()
+    kept = dropout(torch.ones_like(x), 1e-7) != 0
+    assert kept.float().mean().item() > 0.999
+    ref, slope = exact_gelu(x.detach())
+    scale = 1 / (1 - 1e-7)
+    size = x.detach().double().abs().clamp_min(1.0)[kept]
+    err = ((out.double() - ref * scale).abs()[kept] / size).max().item()
+    grad_err = (x.grad.double() - slope * scale).abs()[kept].max().item()
+    # the kernel: A&S 7.1.26's 1.5e-7 on erf plus float32 rounding; F.gelu: its rounding
+    bound = 4e-7 if path == "kernel" else 1e-6
+    assert err < bound and grad_err < 2.5 * bound, (err, grad_err)

@@ -8,9 +8,11 @@ import threading
 
 import pytest
 import torch
+import torch.nn.functional as F
 
 from mfp.model import native
 from mfp.model.attention import SelectiveAttention, build_attention_mask
+from mfp.model.dropout import add_dropout, dropout, gelu_dropout
 
 pytestmark = pytest.mark.skipif(native.unavailable() is not None,
                                 reason=f"the kernel cannot be built here: {native.unavailable()}")
@@ -136,6 +138,13 @@ def test_without_a_compiler_the_composed_path_runs(monkeypatch, tmp_path, caplog
     with torch.inference_mode():
         assert not native.eligible(x)
         out = attn(x, x, build_attention_mask(torch.ones(2, 9, dtype=torch.bool), heads=4))
+    # training's dropouts take their composed path too
+    y = torch.randn(5, 7, requires_grad=True)
+    torch.manual_seed(0)
+    dropped = add_dropout(y, gelu_dropout(y, 0.5), 0.5)
+    dropped.sum().backward()
+    torch.manual_seed(0)
+    torch.testing.assert_close(dropped, y + dropout(dropout(F.gelu(y), 0.5), 0.5))
     assert torch.isfinite(out).all() and not list(tmp_path.iterdir())
 
 
@@ -161,7 +170,10 @@ def test_concurrent_builds_leave_one_whole_library(monkeypatch, tmp_path) -> Non
     assert [p.name for p in tmp_path.iterdir()] == [target.name]  # no temporary left behind
     import ctypes
 
-    assert hasattr(ctypes.CDLL(str(target)), "mfp_selective_attention_forward")
+    library = ctypes.CDLL(str(target))
+    for symbol in ("mfp_selective_attention_forward", "mfp_selective_attention_backward",
+                   "mfp_dropout", "mfp_gelu_dropout", "mfp_gelu_dropout_backward"):
+        assert hasattr(library, symbol), symbol
 
 
 def gradients(attn: SelectiveAttention, q: torch.Tensor | None, x: torch.Tensor, mask,

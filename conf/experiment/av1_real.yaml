@@ -33,6 +33,12 @@ model:
 trainer:
   max_epochs: 24
   gradient_clip_val: null
+# No early stopping within the schedule (the NaN guard stays): most of the gain comes while the
+# cosine schedule decays (epochs 14-24), and a run that sits near 2.9-3.2 m for 10 epochs first
+# was stopped by the default patience before it; see experiments/RESULTS.md.
+callbacks:
+  early_stopping:
+    patience: ${trainer.max_epochs}
 
 run_name: av1_real
 tags: [table1, av1_real, real_data]

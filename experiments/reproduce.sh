@@ -4,6 +4,7 @@
 #   bash experiments/reproduce.sh synthetic   # Tables 4 + 5 + CV on the synthetic default, 3 seeds
 #   bash experiments/reproduce.sh av1_real    # the real Argoverse 1 subset: the recipe (3 seeds) and CV
 #   bash experiments/reproduce.sh av1_tables  # Tables 4 + 5 on av1_real at the quick budget, 3 seeds
+#                                             # (EPOCHS_AV1=24: at the recipe's budget, ~1.7 h)
 #   bash experiments/reproduce.sh av1_options # the recipe's options (EMA, mirror, ...) at the same budget, 3 seeds
 #   bash experiments/reproduce.sh av1_long    # the av1_real full model with a 4x budget (mfp_long)
 #   bash experiments/reproduce.sh ethucy      # ETH/UCY, five leave-one-out folds, best-of-20

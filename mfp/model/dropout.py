@@ -12,8 +12,8 @@ hidden tensor and both residual branches) took about a quarter of the step. Two 
   CPU fp32 wherever `native.eligible` holds): the mask is a hash of a seed and each element's
   index, computed where it is used. The forward (with the residual add, or the GELU before
   it) and the backward are one pass each, and autograd saves only the seed (and GELU's
-  input, which `F.gelu` saves too). Each kept element's drop decision uses 24
-  uniform bits (p resolved to 2^-24).
+  input, which `F.gelu` saves too). Each element's drop decision uses 24 uniform bits (p
+  resolved to 2^-24).
 - **Composed** (CPU without the kernel): each 64-bit draw of torch's generator (`random_` on
   int64, 63 random bits) is cut into four 15-bit uniforms, and an element is dropped when its
   uniform falls below round(p * 2^15) (p resolved to 2^-15: 0.1 -> 0.100006). Autograd keeps
@@ -78,9 +78,8 @@ class _HashedDropout(torch.autograd.Function):
         seed = native.dropout_seed(p)
         x = x.contiguous()
         base = None if base is None else base.contiguous()
-        out = torch.empty_like(x, memory_format=torch.contiguous_format)
         ctx.p, ctx.seed, ctx.has_base = p, seed, base is not None
-        return native.dropout_into(out, x, base, p, seed)
+        return native.dropout_into(torch.empty_like(x), x, base, p, seed)
 
     @staticmethod
     def backward(ctx, grad: Tensor) -> tuple[Tensor, Tensor | None, None]:
@@ -115,22 +114,27 @@ def _fast_path(x: Tensor) -> bool:
             and not torch.compiler.is_exporting())
 
 
+def _kernel(x: Tensor, p: float, training: bool) -> bool:
+    """Whether the kernel runs this dropout (`native.eligible` covers device, dtype and
+    graph capture; p = 0 and p = 1 are the plain paths' special cases)."""
+    return training and 0.0 < p < 1.0 and native.eligible(x)
+
+
 def dropout(x: Tensor, p: float, training: bool = True) -> Tensor:
     """`F.dropout(x, p, training)` in distribution (see the module docstring)."""
     if not training or p == 0.0:
         return x
+    if _kernel(x, p, training):
+        return _HashedDropout.apply(x, None, p)
     if p == 1.0 or not _fast_path(x):
         return F.dropout(x, p, training)
-    if native.eligible(x):
-        return _HashedDropout.apply(x, None, p)
     return _Dropout.apply(x, p)  # without autograd recording, just its forward
 
 
 def add_dropout(base: Tensor, x: Tensor, p: float, training: bool = True) -> Tensor:
     """`base + dropout(x, p, training)`: with the kernel, one pass (and one in backward);
     `base` and `x` of one shape."""
-    if (training and 0.0 < p < 1.0 and base.shape == x.shape and base.dtype == x.dtype
-            and _fast_path(x) and native.eligible(x)):
+    if _kernel(x, p, training) and base.shape == x.shape and base.dtype == x.dtype:
         return _HashedDropout.apply(x, base, p)
     return base + dropout(x, p, training)
 
@@ -139,7 +143,7 @@ def gelu_dropout(x: Tensor, p: float, training: bool = True) -> Tensor:
     """`dropout(F.gelu(x), p, training)` (exact GELU): with the kernel, one pass (and one in
     backward), GELU and its slope to an absolute error of ~2e-7 max(1, |x|), as accurate as
     `F.gelu` in float32."""
-    if training and 0.0 < p < 1.0 and _fast_path(x) and native.eligible(x):
+    if _kernel(x, p, training):
         return _GeluDropout.apply(x, p)
     return dropout(F.gelu(x), p, training)
 

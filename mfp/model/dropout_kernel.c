@@ -57,8 +57,7 @@ static inline vf normal_cdf(vf x, vf *density) {
  * backward), the elements index .. index + 15 */
 static inline vf block(enum op op, const float *a, const float *b, uint64_t index, float p,
                        float scale, uint64_t seed) {
-    const vf factor = p > 0.0f ? keep_where(splat(scale), uniforms(seed, index) >= p)
-                               : splat(1.0f);
+    const vf factor = keep_where(splat(scale), uniforms(seed, index) >= p);
     const vf x = *(const vf_unaligned *)a;
     vf density;
     if (op == DROPOUT)

@@ -153,9 +153,9 @@ def unavailable() -> str | None:
 
 
 def eligible(x: Tensor) -> bool:
-    """Whether `score_map` can run for the input `x`: eager CPU fp32 (inference or training)
-    with the kernel built. Cheap tests first; the build happens on the first call that passes
-    them."""
+    """Whether the kernels (`score_map`, and the dropouts of `mfp.model.dropout`) can run for
+    the input `x`: eager CPU fp32 (inference or training) with the library built. Cheap tests
+    first; the build happens on the first call that passes them."""
     return (_enabled and x.device.type == "cpu" and x.dtype == torch.float32
             and not torch.jit.is_tracing() and not torch.jit.is_scripting()
             and not torch.compiler.is_compiling() and not torch.compiler.is_exporting()

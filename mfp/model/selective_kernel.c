@@ -253,7 +253,8 @@ static void row_factors(const Problem *P, const Scratch *S, int64_t b, int64_t h
         vi inside = (vi)(lane + (uint32_t)(ch * LANES)) < (int32_t)P->len_k;
         vf factor = splat(keep);
         if (P->dropout > 0.0f)
-            factor = keep_where(factor, uniforms(P->seed, first + (uint64_t)(ch * LANES)) >= P->dropout);
+            factor = keep_where(factor,
+                                uniforms(P->seed, first + (uint64_t)(ch * LANES)) >= P->dropout);
         *(vf *)(S->factor + ch * LANES) = keep_where(factor, inside);
     }
 }

@@ -15,9 +15,6 @@ from mfp.model import native
 from mfp.model.dropout import Dropout, add_dropout, dropout, gelu_dropout, keep_mask
 from tests.model.conftest import count_saved
 
-needs_kernel = pytest.mark.skipif(native.unavailable() is not None,
-                                  reason="mfp's C kernels could not be built here")
-
 
 @pytest.fixture(params=["kernel", "composed"], autouse=True)
 def path(request):
@@ -148,7 +145,6 @@ def test_add_dropout_is_the_residual_sum_and_its_gradients() -> None:
                                + dropout(x.detach()[:, -1:].contiguous(), 0.3))
 
 
-@needs_kernel
 def test_the_kernel_saves_only_its_seed_for_backward(path: str) -> None:
     x = torch.randn(64, 300, requires_grad=True)
     base = torch.randn(64, 300)

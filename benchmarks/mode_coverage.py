@@ -6,9 +6,11 @@ Usage: python benchmarks/mode_coverage.py CHECKPOINT [--lateral 2.0] [--split va
 Winner-takes-all gives each mode the scenes it is closest to, so the K modes can settle on an
 uneven share of the outcomes: on av1_real a run may keep one mode for left turns and none for
 right turns. In the target frame (heading along +x, y to the left) this prints, per mode, the
-mean endpoint y and the mean probability, and beside the share of ground-truth endpoints more
-than `--lateral` metres to either side, the share of scenes where at least one mode ends there.
-A side whose ground-truth share is well above its covered share is missed on most of its scenes.
+mean endpoint y, its standard deviation over the scenes (a mode far to one side with a small
+one is a fixed turn offset, the same in every scene) and the mean probability, and beside the
+share of ground-truth endpoints more than `--lateral` metres to either side, the share of
+scenes where at least one mode ends there. A side whose ground-truth share is well above its
+covered share is missed on most of its scenes.
 """
 
 from __future__ import annotations
@@ -60,6 +62,8 @@ def main() -> None:
     cov = lateral_coverage(end, gt, args.lateral)
     print(f"{len(gt)} {args.split} scenes with a final future step, K = {end.shape[1]}")
     print("  per mode, mean endpoint y (m): " + " ".join(f"{v:6.2f}" for v in end.mean(0).tolist()))
+    # a mode whose endpoint barely moves from scene to scene is a fixed offset from the anchor
+    print("  per mode, std over scenes (m): " + " ".join(f"{v:6.2f}" for v in end.std(0).tolist()))
     print("  per mode, mean probability:    " + " ".join(f"{v:6.3f}" for v in p.mean(0).tolist()))
     for side in ("left", "right"):
         print(f"  {side:5s} beyond {args.lateral:g} m: ground truth {cov['gt_' + side]:.3f} of "

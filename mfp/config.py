@@ -94,6 +94,7 @@ class MFPNetSchema:
     cv_window: int = MISSING
     input_scale: list[float] | None = None  # divisors of the history features (null: none)
     offset_speed_floor: float | None = None  # offsets scaled by anchor speed + this (m/s; null: off)
+    shared_offset: bool = False  # one scene-dependent offset added to every mode (not in the paper)
     chunk_rows: int | None = 1280  # agent encoders in chunks of at most B x A rows (null: one pass)
 
 

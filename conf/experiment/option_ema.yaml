@@ -6,5 +6,10 @@
 defaults:
   - /callbacks/ema: default
 
+# ~500-step memory: about 3 of av1_real's epochs (163 batches of 16)
+callbacks:
+  ema:
+    decay: 0.998
+
 run_name: option_ema
 tags: [option_ema, not_in_paper]

@@ -29,6 +29,7 @@ net:
   cv_window: 5           # observed steps averaged for that velocity
   input_scale: null      # divisors of x, y, vx, vy before the embedding, e.g. [20, 20, 5, 5] (option_input_scale)
   offset_speed_floor: null  # m/s: offsets from the anchor scaled by its speed plus this floor (pedestrian folds)
+  shared_offset: false   # one offset from the target's node added to every mode (option_shared_offset)
   chunk_rows: 1280       # agent encoders in chunks of at most this many agent rows (B x A), checkpointed in training:
                          # bounds the few large size-bucketed batches (README job: 1.9 GB peak, +8 % time; null: one pass)
 lr: 2.0e-3

@@ -34,6 +34,14 @@ Open choices resolved (beyond those in each part's docstring):
   with this scaling the same learnt spread of modes carries over to a test scene whose agents
   move faster than the training scenes' (ETH/UCY's leave-one-out folds), and the floor keeps a
   standing agent's modes from collapsing onto its position.
+- `shared_offset` (off by default; not in the paper): one more MLP, from the target's node after
+  social attention, regresses a trajectory offset `[B, T_f, 2]` that is added to every mode's
+  positions (before the anchor and its speed scaling). Under winner-takes-all a mode learns
+  only from the scenes it wins, and on small real data some modes stay fixed offsets, the
+  same in every scene (`benchmarks/mode_coverage.py`: their endpoints vary over scenes no
+  more than the anchor's do); the shared part is trained by every scene's winner, so every
+  mode inherits what the scene says about its future, and the per-mode outputs become
+  deviations from it.
 - `chunk_rows` (1280 by default, None for one pass; memory, not modelling): a batch with more
   than that many agent rows (B x A, padding included) runs the per-agent encoders (embedding,
   filter, temporal branches) in chunks of at most that many rows, and in training each chunk
@@ -70,6 +78,7 @@ from mfp.model.attention import ATTENTION_MODES, build_attention_mask
 from mfp.model.baselines import recent_velocity
 from mfp.model.decoder import MultimodalHead
 from mfp.model.frequency import HistoryEmbedding, MoEFrequencyFilter
+from mfp.model.layers import MLP
 from mfp.model.spatial import ModeQueryDecoder, SocialEncoder
 from mfp.model.temporal import TemporalEncoder
 
@@ -107,6 +116,7 @@ class MFPNet(nn.Module):
         cv_window: int = 5,
         input_scale: Sequence[float] | None = None,
         offset_speed_floor: float | None = None,
+        shared_offset: bool = False,
         chunk_rows: int | None = 1280,
         dt: float = 0.1,
     ) -> None:
@@ -155,6 +165,7 @@ class MFPNet(nn.Module):
         self.modes = ModeQueryDecoder(hidden, num_modes, heads, mode_layers, spatial_attention,
                                       **shared)
         self.head = MultimodalHead(hidden, t_f)
+        self.shared_offset = MLP(hidden, hidden, 2 * t_f) if shared_offset else None
 
     def encode_agents(self, feats: Tensor, steps_valid: Tensor) -> Tensor:
         """Every agent's history on its own: feats [B*A, T_h, F], steps_valid [B*A, T_h] ->
@@ -199,6 +210,9 @@ class MFPNet(nn.Module):
                                     heads=None if native.eligible(nodes) else self.heads)
         nodes = self.social(nodes, agent_mask, mask)
         out = self.head(self.modes(nodes, agent_mask, anchor=nodes[:, 0], mask=mask))
+        if self.shared_offset is not None:  # one offset for every mode, from the target's node
+            shared = self.shared_offset(nodes[:, 0]).view(b, 1, self.t_f, 2)
+            out["traj"] = out["traj"] + shared
         if self.cv_anchor:
             # The head regresses offsets from the target's constant-velocity extrapolation (mean
             # velocity of its last cv_window observed steps), so training starts from the

@@ -234,6 +234,27 @@ def test_offset_speed_floor_needs_the_anchor_and_a_positive_floor(kw) -> None:
         _net(**kw)
 
 
+def test_shared_offset_adds_one_scene_dependent_offset_to_every_mode(scene) -> None:
+    """With `shared_offset`, every mode's positions are the plain network's (same weights) plus
+    one offset per scene, the same for each mode and different between scenes; velocities and
+    logits are the plain network's. A loss on a single mode trains the shared head."""
+    batch = collate_scenes([scene(a, 20, 30, seed=a) for a in (3, 8)])
+    plain, shared = _net(), _net(shared_offset=True)
+    missing = shared.load_state_dict(plain.state_dict(), strict=False).missing_keys
+    assert missing and all(k.startswith("shared_offset.") for k in missing)
+    with torch.no_grad():
+        got, want = shared(batch), plain(batch)
+    delta = got["traj"] - want["traj"]  # [B, K, T_f, 2]
+    torch.testing.assert_close(delta, delta[:, :1].expand_as(delta), atol=1e-5, rtol=0)
+    assert float((delta[0, 0] - delta[1, 0]).abs().max()) > 1e-3  # it depends on the scene
+    torch.testing.assert_close(got["vel"], want["vel"])
+    torch.testing.assert_close(got["logits"], want["logits"])
+    shared.train()
+    shared(batch)["traj"][:, 2].square().mean().backward()  # one mode, as winner-takes-all does
+    assert all(p.grad is not None and float(p.grad.abs().sum()) > 0
+               for p in shared.shared_offset.parameters())
+
+
 def _values_and_grads(net: MFPNet, batch) -> tuple[dict, dict]:
     net.zero_grad()
     out = net(batch)

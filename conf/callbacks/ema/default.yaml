@@ -5,6 +5,6 @@
 # resumed run continues both. Not in the paper.
 #   python -m mfp.run +experiment=av1_real +callbacks/ema=default callbacks.ema.decay=0.995
 _target_: lightning.pytorch.callbacks.EMAWeightAveraging
-decay: 0.99                   # ~100-step memory: a few epochs of av1_real's 41 batches each
+decay: 0.99                   # ~100-step memory (option_ema sets 0.998 for av1_real's 163 steps per epoch)
 update_every_n_steps: 1
 update_starting_at_step: null # null: from the first step (the first update copies the weights)

@@ -6,6 +6,7 @@
 #   bash experiments/reproduce.sh av1_tables  # Tables 4 + 5 on av1_real at the quick budget, 3 seeds
 #                                             # (EPOCHS_AV1=24: at the recipe's budget, ~1.7 h)
 #   bash experiments/reproduce.sh av1_options # the recipe's options (EMA, mirror, ...) at the same budget, 3 seeds
+#                                             # (EPOCHS_AV1=24: at the recipe's budget)
 #   bash experiments/reproduce.sh av1_long    # the av1_real full model with a 4x budget (mfp_long)
 #   bash experiments/reproduce.sh ethucy      # ETH/UCY, five leave-one-out folds, best-of-20
 #   bash experiments/reproduce.sh corruption  # full model vs ablation_filter (and CV) under outliers
@@ -23,7 +24,7 @@ LOGS=${REPRO_LOGS:-logs/repro}
 PY=${PYTHON:-$([ -x .venv/bin/python ] && echo .venv/bin/python || echo python)}  # make install's venv when there is one
 SEEDS=${SEEDS:-1,2,3}
 # (option_warmup is not among them: the recipe has its 20 % warm-up)
-OPTIONS="option_ema,option_mirror,option_extra_targets,option_label_smoothing,option_input_scale"
+OPTIONS="option_ema,option_mirror,option_extra_targets,option_label_smoothing,option_input_scale,option_shared_offset"
 ROWS="full,ablation_filter,ablation_trend,ablation_tsam,ablation_ssam,ablation_patch_loss,attention_dense,attention_sparse,attention_weighted"
 FOLDS="eth,hotel,univ,zara1,zara2"
 AV1=${MFP_AV1_REAL:-../shared/data/argoverse1_dev/argoverse1_dev.tar.xz}

@@ -5,7 +5,12 @@
   steps, chosen without gradient (ties: the lower mode index). On that mode: smooth-L1 or Laplace
   NLL on the positions, plus the same on the velocities when the model outputs `vel`. Ground-truth
   velocities are finite differences of `fut` divided by `dt`; the first one starts from the
-  frame origin, which is the target's current position in the target-centric frame.
+  frame origin, which is the target's current position in the target-centric frame. With
+  `wta_relax` = eps (not in the paper; off by default) the winner's term weighs `1 - eps` and
+  the mean of the other modes' terms `eps` (relaxed winner-takes-all, Rupprecht et al., ICCV
+  2017): under plain WTA a mode learns only from the scenes it wins, so a mode that wins few
+  keeps whatever it learnt early (on small real data often a fixed offset, the same in every
+  scene); the relaxed term gives every mode a small gradient from every scene.
 - **L_cls**: cross-entropy of the mode logits against the best mode, or, with
   `soft_temperature`, against `softmax(-displacement / temperature)` over the modes. With
   `label_smoothing` = eps (not in the paper; off by default) the target is mixed with the uniform
@@ -268,6 +273,7 @@ class TrajectoryLoss(nn.Module):
         smooth_l1_beta: float = 1.0,
         laplace_eps: float = 1e-6,
         vel_weight: float = 1.0,
+        wta_relax: float = 0.0,
         dt: float | None = None,
         soft_temperature: float | None = None,
         label_smoothing: float = 0.0,
@@ -293,6 +299,9 @@ class TrajectoryLoss(nn.Module):
         if not 0.0 <= float(label_smoothing) < 1.0:
             raise ValueError(f"model.loss.label_smoothing must be in [0, 1), got {label_smoothing!r}")
         self.label_smoothing = float(label_smoothing)
+        if not 0.0 <= float(wta_relax) < 1.0:
+            raise ValueError(f"model.loss.wta_relax must be in [0, 1), got {wta_relax!r}")
+        self.wta_relax = float(wta_relax)
         self.patch_kwargs = dict(
             patch_len=patch_len, patch_stride=patch_stride, patch_len_max=patch_len_max,
             cover_tail=cover_tail, corr_eps=corr_eps, sigma_eps=sigma_eps,
@@ -305,9 +314,28 @@ class TrajectoryLoss(nn.Module):
         self.register_buffer("scale", scale_t.expand(2).clone(), persistent=False)
 
     def _reg(self, output: Mapping[str, torch.Tensor], fut, fut_mask, best) -> dict[str, torch.Tensor]:
+        """L_reg on the winner (`reg_pos`, `reg_vel` its parts); with `wta_relax` eps, `reg` is
+        `(1 - eps)` times the winner's term plus `eps` times the other modes' mean term."""
+        winner = self._mode_reg(output, fut, fut_mask, lambda x: _gather_mode(x, best))
+        if self.wta_relax == 0:
+            return winner
+        k = output["traj"].shape[1]
+        if k < 2:
+            return winner
+        # every mode's term, normalised like the winner's (per valid step of the batch), so the
+        # others' mean is (K * every - winner) / (K - 1)
+        every = self._mode_reg(output, fut[:, None].expand(-1, k, -1, -1).flatten(0, 1),
+                               fut_mask[:, None].expand(-1, k, -1).flatten(0, 1),
+                               lambda x: x.flatten(0, 1))
+        others = (k * every["reg"] - winner["reg"]) / (k - 1)
+        return {**winner, "reg": (1.0 - self.wta_relax) * winner["reg"] + self.wta_relax * others}
+
+    def _mode_reg(self, output: Mapping[str, torch.Tensor], fut, fut_mask, pick) -> dict[str, torch.Tensor]:
+        """Positions (+ velocities) term of the modes `pick` selects from `[B, K, ...]` outputs,
+        against `fut` [N, T_f, 2] / `fut_mask` [N, T_f] (N rows of the picked modes)."""
         laplace = self.reg_type == "laplace"
-        traj = _gather_mode(output["traj"], best).float()
-        pos_scale = _gather_mode(output["scale"], best).float() if laplace and "scale" in output else None
+        traj = pick(output["traj"]).float()
+        pos_scale = pick(output["scale"]).float() if laplace and "scale" in output else None
         kw = dict(reg_type=self.reg_type, smooth_l1_beta=self.smooth_l1_beta,
                   laplace_eps=self.laplace_eps)
         pos = regression_loss(traj, fut, fut_mask, scale=pos_scale, **kw)
@@ -318,9 +346,9 @@ class TrajectoryLoss(nn.Module):
             raise ValueError("the model outputs 'vel', so TrajectoryLoss needs dt (seconds per "
                              "future step: 0.5 for nuScenes, 0.1 for Argoverse)")
         v_gt, v_mask = velocity_targets(fut, fut_mask, self.dt)
-        v_scale = (_gather_mode(output["vel_scale"], best).float()
+        v_scale = (pick(output["vel_scale"]).float()
                    if laplace and "vel_scale" in output else None)
-        v = regression_loss(_gather_mode(vel, best).float(), v_gt, v_mask, scale=v_scale, **kw)
+        v = regression_loss(pick(vel).float(), v_gt, v_mask, scale=v_scale, **kw)
         return {"reg": pos + self.vel_weight * v, "reg_pos": pos, "reg_vel": v}
 
     def forward(

@@ -409,3 +409,49 @@ def test_label_smoothing_keeps_the_scores_away_from_certainty():
     assert float(logits.grad.abs().max()) < 1e-6
     with pytest.raises(ValueError, match="label_smoothing"):
         TrajectoryLoss(label_smoothing=1.0)
+
+
+# --- relaxed winner-takes-all ---------------------------------------------------------------
+
+
+def test_relaxed_wta_weighs_the_winner_and_the_other_modes_mean():
+    """reg = (1 - eps) L(winner) + eps mean_{k != winner} L(k), each L the mode's position and
+    velocity term over the valid steps; the logged reg_pos / reg_vel stay the winner's."""
+    fut = smooth_future(3, 12)
+    mask = full_mask(3, 12)
+    mask[1, 9:] = False
+    g = torch.Generator().manual_seed(1)
+    out = {"traj": fut[:, None] + torch.randn(3, 4, 12, 2, generator=g),
+           "vel": torch.randn(3, 4, 12, 2, generator=g), "logits": torch.zeros(3, 4)}
+    eps, dt = 0.1, 0.5
+    got = TrajectoryLoss(wta_relax=eps, beta=0.0, gamma=0.0, dt=dt)(out, fut, mask)
+    plain = TrajectoryLoss(beta=0.0, gamma=0.0, dt=dt)(out, fut, mask)
+    best = best_mode(out["traj"], fut, mask)
+    v_gt, v_mask = velocity_targets(fut, mask, dt)
+
+    def mode_term(k: torch.Tensor) -> torch.Tensor:
+        rows = torch.arange(3)
+        return (regression_loss(out["traj"][rows, k], fut, mask)
+                + regression_loss(out["vel"][rows, k], v_gt, v_mask))
+
+    others = [mode_term(torch.tensor([k if k < int(b) else k + 1 for b in best])) for k in range(3)]
+    want = (1 - eps) * mode_term(best) + eps * torch.stack(others).mean()
+    torch.testing.assert_close(got["reg"], want, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(got["reg_pos"], plain["reg_pos"])
+    torch.testing.assert_close(got["reg_vel"], plain["reg_vel"])
+
+
+def test_relaxed_wta_trains_every_mode_and_eps_zero_is_plain_wta():
+    fut = smooth_future(3, 12)
+    base = fut[:, None] + torch.randn(3, 4, 12, 2, generator=torch.Generator().manual_seed(2))
+    grads = {}
+    for eps in (0.0, 0.05):
+        traj = base.clone().requires_grad_()
+        loss = TrajectoryLoss(alpha=1.0, beta=0.0, gamma=0.0, wta_relax=eps)
+        loss({"traj": traj, "logits": torch.zeros(3, 4)}, fut, full_mask(3, 12))["loss"].backward()
+        grads[eps] = traj.grad.abs().sum(dim=(2, 3))
+    best = best_mode(base, fut, full_mask(3, 12))
+    assert torch.equal(grads[0.0] > 0, torch.nn.functional.one_hot(best, 4).bool())
+    assert bool((grads[0.05] > 0).all())
+    with pytest.raises(ValueError, match="wta_relax"):
+        TrajectoryLoss(wta_relax=1.0)

@@ -6,6 +6,7 @@ beta: 1.0
 gamma: 1.0
 reg_type: smooth_l1
 vel_weight: 1.0
+wta_relax: 0.0         # relaxed winner-takes-all: the other modes' mean L_reg weighs eps, the winner 1 - eps (mfp/losses.py); not in the paper
 label_smoothing: 0.0    # mode-score target (1 - eps) one-hot + eps / K (mfp/losses.py); not in the paper
 patch_len: null        # null: Fourier-adaptive patch length from the ground truth
 patch_stride: null

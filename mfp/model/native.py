@@ -53,7 +53,8 @@ from torch import Tensor
 log = logging.getLogger(__name__)
 
 SOURCES = tuple(Path(__file__).with_name(name) for name in ("selective_kernel.c",
-                                                             "dropout_kernel.c"))
+                                                             "dropout_kernel.c",
+                                                             "branch_kernel.c"))
 HEADERS = (Path(__file__).with_name("kernel_vectors.h"),)
 FLAGS = ("-O3", "-march=native", "-fopenmp", "-fPIC", "-shared")
 MODES = {"selective": 0, "weighted": 1, "sparse": 2}
@@ -135,8 +136,10 @@ def _load() -> ctypes.CDLL | None:
         lib.mfp_dropout.argtypes = [ptr, ptr, ptr, i64, f32, u64, cint]
         lib.mfp_gelu_dropout.argtypes = [ptr, ptr, i64, f32, u64, cint]
         lib.mfp_gelu_dropout_backward.argtypes = [ptr, ptr, ptr, i64, f32, u64, cint]
+        lib.mfp_temporal_branch_forward.argtypes = [ctypes.POINTER(_Branch), ptr, cint]
         for fn in (lib.mfp_selective_attention_forward, lib.mfp_selective_attention_backward,
-                   lib.mfp_dropout, lib.mfp_gelu_dropout, lib.mfp_gelu_dropout_backward):
+                   lib.mfp_dropout, lib.mfp_gelu_dropout, lib.mfp_gelu_dropout_backward,
+                   lib.mfp_temporal_branch_forward):
             fn.restype = cint
         _library = lib
     except (OSError, RuntimeError, subprocess.SubprocessError) as err:
@@ -325,3 +328,114 @@ def score_map(query: Tensor, q_col: int, u_col: int, context: Tensor, k_col: int
                        dropout_seed(dropout))
     return _forward(problem,
                     query.new_empty(query.shape[0], query.shape[1], heads * head_dim), None)
+
+
+# --- the temporal branch in one call (branch_kernel.c) ----------------------------------------
+
+BRANCH_MODES = {**MODES, "dense": 3}
+
+
+class _BranchBlock(ctypes.Structure):
+    """The kernel's `Block` (branch_kernel.c), field for field: one attention block's
+    parameters, weights as PyTorch stores them ([out, in], contiguous)."""
+
+    _fields_ = [(name, ctypes.c_void_p) for name in (
+        "norm_q_w", "norm_q_b", "proj_w", "proj_b", "gate_w", "gate_b", "mix", "out_w", "out_b",
+        "norm_ff_w", "norm_ff_b", "up_w", "up_b", "down_w", "down_b")]
+
+
+class _Branch(ctypes.Structure):
+    """The kernel's `Branch` (branch_kernel.c), field for field."""
+
+    _fields_ = [(name, ctypes.c_int64) for name in (
+        "count", "length", "dim", "heads", "head_dim", "gate_hidden", "ffn", "layers",
+        "proj_width", "u_col", "q_col", "k_col", "v_col", "g_col")] + [
+        ("mode", ctypes.c_int32), ("social", ctypes.c_int32)] + [(name, ctypes.c_float) for name in (
+            "scale", "eps_q", "eps_ff", "eps_out")] + [
+        ("tokens", ctypes.c_void_p), ("t_batch", ctypes.c_int64), ("t_row", ctypes.c_int64),
+        ("valid", ctypes.c_void_p), ("v_batch", ctypes.c_int64), ("v_row", ctypes.c_int64)] + [
+        (name, ctypes.c_void_p) for name in ("pos", "summary", "norm_w", "norm_b")] + [
+        ("blocks", ctypes.POINTER(_BranchBlock))]
+
+
+def _fits_branch(block) -> bool:
+    """Whether the kernel covers this AttentionBlock: self-attention, widths in whole 16-lane
+    vectors, fp32 contiguous weights, the standard FFN (Linear -> GELU -> Dropout -> Linear)."""
+    attn = block.attn
+    up, act, _, down = block.ffn
+    hidden = attn.gate_hidden if attn.mode == "selective" else 0
+    return (block.norm_kv is None and type(act) is torch.nn.GELU and act.approximate == "none"
+            and all(n % 16 == 0 for n in (attn.dim, attn.head_dim, up.out_features, hidden))
+            and all(p.dtype == torch.float32 and p.is_contiguous() for p in block.parameters()))
+
+
+def stack_eligible(stack, tokens: Tensor) -> bool:
+    """Whether `temporal_branch` / `social_stack` can run `stack` (a TemporalBranch or a
+    SocialEncoder) on `tokens`: eager CPU fp32 inference (no autograd, eval mode: no dropout)
+    with the library built, at least one block, and every block in the kernel's shapes
+    (`_fits_branch`, checked once per module)."""
+    if torch.is_grad_enabled() or stack.training or not stack.blocks or not eligible(tokens):
+        return False
+    fits = stack.__dict__.get("_native_fits")
+    if fits is None:
+        eps = {(block.norm_q.eps, block.norm_ff.eps) for block in stack.blocks}
+        fits = len(eps) == 1 and all(_fits_branch(block) for block in stack.blocks)
+        stack.__dict__["_native_fits"] = fits
+    return fits
+
+
+def _block_struct(block) -> tuple[_BranchBlock, Tensor | None]:
+    from mfp.model.fused import weight_and_bias  # (fused imports nothing of this module)
+
+    attn = block.attn
+    up, _, _, down = block.ffn
+    proj_w, proj_b = attn.self_proj.packed()
+    gate_w, gate_b = weight_and_bias(attn.gate_out) if attn.mode == "selective" else (None, None)
+    mix = attn.mix_logits.softmax(dim=0) if attn.mode == "weighted" else None
+    tensors = (*weight_and_bias(block.norm_q), proj_w, proj_b, gate_w, gate_b, mix,
+               *weight_and_bias(attn.out), *weight_and_bias(block.norm_ff),
+               *weight_and_bias(up), *weight_and_bias(down))
+    return _BranchBlock(*map(_pointer, tensors)), mix
+
+
+def _run_stack(stack, tokens: Tensor, valid: Tensor, social: bool) -> Tensor:
+    """One kernel call for the attention stack of `stack` (see branch_kernel.c)."""
+    first = stack.blocks[0]
+    attn = first.attn
+    gated = attn.mode == "selective"
+    hidden, dim = (attn.gate_hidden if gated else 0), attn.dim
+    structs, keep = zip(*(_block_struct(block) for block in stack.blocks), strict=True)
+    blocks = (_BranchBlock * len(structs))(*structs)
+    if tokens.stride(2) != 1:
+        tokens = tokens.contiguous()
+    valid = valid.to(torch.bool)
+    n, length = valid.shape
+    norm = stack.norm
+    problem = _Branch(
+        n, length, dim, attn.heads, attn.head_dim, hidden, first.ffn[0].out_features,
+        len(structs), 2 * hidden + 3 * dim, 0, hidden, hidden + dim, hidden + 2 * dim,
+        hidden + 3 * dim, BRANCH_MODES[attn.mode], int(social), attn.scale, first.norm_q.eps,
+        first.norm_ff.eps, norm.eps, tokens.data_ptr(), tokens.stride(0), tokens.stride(1),
+        valid.data_ptr(), valid.stride(0), valid.stride(1),
+        0 if social else stack.pos.data_ptr(), 0 if social else stack.summary.data_ptr(),
+        norm.weight.data_ptr(), norm.bias.data_ptr(), blocks)
+    out = tokens.new_empty((n, length, dim) if social else (n, dim))
+    if _library.mfp_temporal_branch_forward(ctypes.byref(problem), out.data_ptr(),
+                                            torch.get_num_threads()):
+        raise MemoryError("the attention-stack kernel could not allocate its buffers")
+    del keep  # the weighted mode's mix weights, alive until the call returned
+    return out
+
+
+def temporal_branch(branch, tokens: Tensor, valid: Tensor) -> Tensor:
+    """`branch.forward(tokens, valid)` of a TemporalBranch in one kernel call (see
+    branch_kernel.c): tokens [N, L, D] fp32 with unit stride along D, valid [N, L] bool ->
+    the summary states [N, D]. Call only where `stack_eligible`."""
+    return _run_stack(branch, tokens, valid, social=False)
+
+
+def social_stack(encoder, nodes: Tensor, agent_mask: Tensor) -> Tensor:
+    """`encoder.forward(nodes, agent_mask)` of a SocialEncoder in one kernel call: nodes
+    [B, A, D] fp32 with unit stride along D, agent_mask [B, A] bool (every scene with at least
+    one real agent) -> [B, A, D]. Call only where `stack_eligible`."""
+    return _run_stack(encoder, nodes, agent_mask, social=True)

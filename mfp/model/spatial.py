@@ -28,6 +28,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
+from mfp.model import native
 from mfp.model.attention import AttentionMask, build_attention_mask
 from mfp.model.layers import AttentionBlock, layer_norm
 
@@ -61,6 +62,8 @@ class SocialEncoder(nn.Module):
     def forward(self, nodes: Tensor, agent_mask: Tensor,
                 mask: AttentionMask | None = None) -> Tensor:
         """`mask`: `build_attention_mask(agent_mask)`, when the caller shares one."""
+        if native.stack_eligible(self, nodes):  # eager CPU inference: one kernel call
+            return native.social_stack(self, nodes, agent_mask)
         if mask is None:
             mask = build_attention_mask(agent_mask, heads=_heads(self.blocks))
         for block in self.blocks:

@@ -97,6 +97,8 @@ class TemporalBranch(nn.Module):
         # are left unzeroed: they sit at masked key positions, so no layer reads them. The last
         # block only updates the summary token (the only state read afterwards); its causal row
         # sees every valid key and is never empty.
+        if native.stack_eligible(self, tokens):  # eager CPU inference: one kernel call
+            return native.temporal_branch(self, tokens, valid)
         x, key_valid = self._inputs(tokens, valid)
         if len(self.blocks) == 0:
             return self.norm(x[:, -1])

@@ -1,0 +1,185 @@
+"""The temporal-branch kernel (mfp/model/native.py `temporal_branch`, branch_kernel.c): the same
+function as TemporalBranch's composed operators for every attention mode and mask, only in eager
+CPU inference, and never stale when the weights change."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from mfp.data.batch import collate_scenes
+from mfp.model import MFPNet, native
+from mfp.model.spatial import SocialEncoder
+from mfp.model.temporal import TemporalBranch
+
+pytestmark = pytest.mark.skipif(native.unavailable() is not None,
+                                reason=f"the kernel cannot be built here: {native.unavailable()}")
+
+MODES = ["selective", "weighted", "sparse", "dense"]
+
+
+def branch(mode: str, length: int, layers: int, dim: int = 64, heads: int = 4,
+           gate_hidden: int = 16, seed: int = 0) -> TemporalBranch:
+    """A branch in eval mode with its gates and mixes moved off their symmetric start."""
+    torch.manual_seed(seed)
+    br = TemporalBranch(dim, length, heads, layers, mode, gate_hidden=gate_hidden,
+                        dropout=0.1).eval()
+    with torch.no_grad():
+        for block in br.blocks:
+            if mode == "selective":
+                block.attn.gate_out.weight.normal_(std=0.7)
+                block.attn.gate_out.bias.normal_(std=0.5)
+            if mode == "weighted":
+                block.attn.mix_logits.copy_(torch.tensor([0.4, -0.3]))
+            for norm in (block.norm_q, block.norm_ff):
+                norm.weight.normal_(1.0, 0.2)
+                norm.bias.normal_(std=0.2)
+    return br
+
+
+def observed(n: int, length: int) -> torch.Tensor:
+    """Full rows, leading gaps, an inner gap, one step, none at all."""
+    valid = torch.ones(n, length, dtype=torch.bool)
+    valid[1, : length // 2] = False
+    if length > 4:
+        valid[2, 1:3] = False
+    valid[3, :-1] = False
+    valid[4] = False
+    return valid
+
+
+def kernel_and_composed(br: TemporalBranch, tokens: torch.Tensor, valid: torch.Tensor):
+    with torch.inference_mode():
+        assert native.stack_eligible(br, tokens)
+        fused = br(tokens, valid)
+        previous = native.set_native(False)
+        try:
+            composed = br(tokens, valid)
+        finally:
+            native.set_native(previous)
+    return fused, composed
+
+
+@pytest.mark.parametrize("mode", MODES)
+@pytest.mark.parametrize(("length", "layers"), [(1, 1), (10, 2), (20, 2), (20, 1), (33, 3)])
+def test_the_kernel_equals_the_masked_stack(mode, length, layers) -> None:
+    """Every agent's summary state, for agents with gaps, a single step or no step observed,
+    sequences below, at and across whole 16-lane vectors, one to three blocks."""
+    br = branch(mode, length, layers, seed=length + layers)
+    tokens = torch.randn(7, length, 64)
+    fused, composed = kernel_and_composed(br, tokens, observed(7, length))
+    torch.testing.assert_close(fused, composed, atol=2e-5, rtol=1e-5)
+
+
+def test_other_widths_and_strided_tokens() -> None:
+    br = branch("selective", 12, 2, dim=32, heads=2, gate_hidden=32, seed=3)
+    tokens = torch.randn(6, 12, 48)[..., 8:40]  # a view: unit stride along D, row stride 48
+    fused, composed = kernel_and_composed(br, tokens, observed(6, 12))
+    torch.testing.assert_close(fused, composed, atol=2e-5, rtol=1e-5)
+
+
+def test_widths_outside_whole_vectors_keep_the_composed_path() -> None:
+    br = branch("selective", 8, 2, dim=24, heads=2, gate_hidden=5)
+    with torch.inference_mode():
+        assert not native.stack_eligible(br, torch.randn(2, 8, 24))
+
+
+def test_it_runs_only_in_eager_inference(monkeypatch) -> None:
+    calls = []
+    real = native.temporal_branch
+    monkeypatch.setattr(native, "temporal_branch",
+                        lambda *a, **k: calls.append(1) or real(*a, **k))
+    br = branch("selective", 10, 2)
+    tokens, valid = torch.randn(3, 10, 64), torch.ones(3, 10, dtype=torch.bool)
+    br(tokens, valid)  # autograd records
+    with torch.no_grad():
+        br.train()
+        br(tokens, valid)  # dropout active
+        br.eval()
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            br(tokens, valid)
+    assert calls == []
+    with torch.no_grad():
+        br(tokens, valid)
+    assert calls == [1]
+
+
+def test_weights_written_through_data_are_read_on_the_next_call() -> None:
+    """Weight averaging swaps parameters through `.data` (no version counter sees it): the
+    kernel packs the weights on every call, so the next call computes with the new ones."""
+    br = branch("selective", 10, 2)
+    tokens, valid = torch.randn(5, 10, 64), observed(5, 10)
+    with torch.inference_mode():
+        before = br(tokens, valid)
+    for p in br.parameters():
+        p.data.copy_(p.data * 0.9 + 0.01)
+    fused, composed = kernel_and_composed(br, tokens, valid)
+    assert (fused - before).abs().max() > 1e-3
+    torch.testing.assert_close(fused, composed, atol=2e-5, rtol=1e-5)
+
+
+def test_the_thread_count_does_not_change_the_result() -> None:
+    br = branch("selective", 20, 2)
+    tokens, valid = torch.randn(37, 20, 64), observed(37, 20)
+    previous = torch.get_num_threads()
+    outs = []
+    try:
+        for threads in (1, 2, 3):
+            torch.set_num_threads(threads)
+            with torch.inference_mode():
+                outs.append(br(tokens, valid))
+    finally:
+        torch.set_num_threads(previous)
+    assert torch.equal(outs[0], outs[1]) and torch.equal(outs[0], outs[2])
+
+
+def test_the_network_uses_it_for_both_branches_and_the_social_stack(monkeypatch, scene) -> None:
+    """One call per temporal branch and one for the social stack in an eager inference
+    forward, and the network's outputs equal the composed ones."""
+    calls = []
+    for name in ("temporal_branch", "social_stack"):
+        real = getattr(native, name)
+        monkeypatch.setattr(native, name,
+                            lambda *a, real=real, **k: calls.append(a[0]) or real(*a, **k))
+    net = MFPNet(t_h=20, t_f=30).eval()
+    batch = collate_scenes([scene(9, 20, 30, seed=1, missing=4), scene(4, 20, 30, seed=2)])
+    with torch.inference_mode():
+        fused = net(batch)
+        previous = native.set_native(False)
+        try:
+            composed = net(batch)
+        finally:
+            native.set_native(previous)
+    assert calls == [net.temporal.points, net.temporal.trends, net.social]
+    for key in composed:
+        torch.testing.assert_close(fused[key], composed[key], atol=1e-4, rtol=1e-5)
+
+
+@pytest.mark.parametrize("mode", MODES)
+@pytest.mark.parametrize("agents", [1, 5, 17, 40])
+def test_the_social_stack_equals_the_composed_blocks(mode, agents) -> None:
+    """SocialEncoder in one call: every agent's row (padding agents too, which attend to the
+    real ones) equals the composed blocks', for scene sizes below, at and across whole
+    vectors."""
+    torch.manual_seed(agents)
+    encoder = SocialEncoder(64, 4, 2, mode, dropout=0.1).eval()
+    with torch.no_grad():
+        for block in encoder.blocks:
+            if mode == "selective":
+                block.attn.gate_out.weight.normal_(std=0.7)
+                block.attn.gate_out.bias.normal_(std=0.5)
+            if mode == "weighted":
+                block.attn.mix_logits.copy_(torch.tensor([0.4, -0.3]))
+    nodes = torch.randn(3, agents, 64)
+    agent_mask = torch.ones(3, agents, dtype=torch.bool)
+    agent_mask[1, agents // 2 + 1:] = False  # padding
+    agent_mask[2, 1:] = False  # the target alone
+    with torch.inference_mode():
+        assert native.stack_eligible(encoder, nodes)
+        fused = encoder(nodes, agent_mask)
+        previous = native.set_native(False)
+        try:
+            composed = encoder(nodes, agent_mask)
+        finally:
+            native.set_native(previous)
+    torch.testing.assert_close(fused, composed, atol=2e-5, rtol=1e-5)

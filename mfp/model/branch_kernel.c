@@ -54,6 +54,7 @@ typedef struct {
     const float *norm_ff_w, *norm_ff_b;
     const float *up_w, *up_b;          /* [F][D], [F] */
     const float *down_w, *down_b;      /* [D][F], [D] */
+    const float *norm_kv_w, *norm_kv_b;  /* the context's LayerNorm (cross-attention) */
 } Block;
 
 /* A block's weights packed [in][out]: the projection [D][P], the output projection [D][D], the
@@ -66,15 +67,19 @@ typedef struct {
  * the inputs (tokens [N][L][D] and their validity [N][L] with the given strides), the
  * position embeddings [L][D], the summary token [D], the closing norm and the blocks.
  *
- * `social` = 1 runs SocialEncoder's stack instead (mfp/model/spatial.py): one scene per row of
- * the batch, its agents the tokens; no position embeddings, no summary token, no causal mask:
- * every agent is a query of every block, the valid agents are the keys, and every agent's
- * closing LayerNorm is output ([N][L][D]). */
+ * `kind` SOCIAL runs SocialEncoder's stack instead (mfp/model/spatial.py): one scene per row
+ * of the batch, its agents the tokens; no position embeddings, no summary token, no causal
+ * mask: every agent is a query of every block, the valid agents are the keys, and every
+ * agent's closing LayerNorm is output ([N][L][D]). `kind` CROSS runs ModeQueryDecoder's stack:
+ * the tokens are the scene's L mode queries (all of them queries, none a key), the keys and
+ * values come from the agent nodes in `context` (each block normalises them with its own
+ * LayerNorm, the valid agents `valid` [N][context_len] are the keys), and every query's closing
+ * LayerNorm is output ([N][L][D]). */
 typedef struct {
     int64_t count, length, dim, heads, head_dim, gate_hidden, ffn, layers;
     int64_t proj_width, u_col, q_col, k_col, v_col, g_col;
     int32_t mode;  /* 0 selective, 1 weighted, 2 sparse, 3 dense */
-    int32_t social;  /* 1: a social stack (see below) */
+    int32_t kind;  /* 0 a temporal branch, 1 a social stack, 2 a mode-query stack (below) */
     float scale, eps_q, eps_ff, eps_out;
     const float *tokens;
     int64_t t_batch, t_row;
@@ -82,7 +87,11 @@ typedef struct {
     int64_t v_batch, v_row;
     const float *pos, *summary, *norm_w, *norm_b;
     const Block *blocks;
+    const float *context;  /* mode queries: the agent nodes [N][context_len][D] */
+    int64_t c_batch, c_row, context_len;
 } Branch;
+
+enum { BRANCH = 0, SOCIAL = 1, CROSS = 2 };
 
 static inline int64_t whole(int64_t n, int64_t unit) { return (n + unit - 1) / unit * unit; }
 
@@ -193,21 +202,26 @@ static void layer_norm(const float *x, float *y, int64_t rows, int64_t dim, cons
 /* One thread's scratch for an agent of at most `rows` (padded) kept tokens. */
 typedef struct {
     float *x, *s, *proj, *heads, *hidden, *keys_t, *gate_t, *scores, *weights, *gate, *key_bias;
+    float *ctx, *cs, *cproj;  /* the context, normalised, projected (CROSS) */
     int64_t rows, kp;
 } Scratch;
 
 static float *scratch(const Branch *B, Scratch *S) {
-    const int64_t rows = whole(B->length + 1, 4), kp = whole(B->length + 1, LANES);
+    const int64_t most = B->length + 1 > B->context_len ? B->length + 1 : B->context_len;
+    const int64_t rows = whole(most, 4), kp = whole(most, LANES);
+    const int64_t ctx_rows = B->kind == CROSS ? rows : 0;
     const int64_t sizes[] = {rows * B->dim, rows * B->dim, rows * B->proj_width, rows * B->dim,
                              rows * B->ffn, B->dim * kp, whole(B->gate_hidden, 1) * kp, kp, kp,
-                             kp, kp};
+                             kp, kp, ctx_rows * B->dim, ctx_rows * B->dim,
+                             ctx_rows * B->proj_width};
     int64_t total = 0;
     for (size_t i = 0; i < sizeof sizes / sizeof *sizes; ++i) total += whole(sizes[i], LANES);
     float *buf = aligned_alloc(4 * LANES, sizeof(float) * (size_t)total);
     if (buf == NULL) return NULL;
     memset(buf, 0, sizeof(float) * (size_t)total);
     float **fields[] = {&S->x, &S->s, &S->proj, &S->heads, &S->hidden, &S->keys_t, &S->gate_t,
-                        &S->scores, &S->weights, &S->gate, &S->key_bias};
+                        &S->scores, &S->weights, &S->gate, &S->key_bias, &S->ctx, &S->cs,
+                        &S->cproj};
     int64_t at = 0;
     for (size_t i = 0; i < sizeof sizes / sizeof *sizes; ++i) {
         *fields[i] = buf + at;
@@ -218,31 +232,40 @@ static float *scratch(const Branch *B, Scratch *S) {
     return buf;
 }
 
-/* Attention of the kept tokens' queries `first` .. n - 1 over the keys b <= a (the causal
- * branch) or over the keys whose S->key_bias is 0 (social: 0 for valid agents, -inf for
- * padding), from the projections in S->proj; the heads' merged values into S->heads (row
- * a - first). */
-static void attend(const Branch *B, const Block *K, const Scratch *S, int64_t n, int64_t first) {
-    const int64_t kp = S->kp, chunks = whole(n, LANES) / LANES, d = B->head_dim;
+/* Attention of the queries `first` .. n_q - 1 (rows of `q_src`) over the keys b <= a (a
+ * temporal branch) or over the keys whose S->key_bias is 0 (0 for valid agents, -inf for
+ * padding), the n_k rows of `k_src`; both sources are projections, rows of proj_width. The
+ * heads' merged values into S->heads (row a - first). */
+static void attend(const Branch *B, const Block *K, const Scratch *S, const float *q_src,
+                   int64_t n_q, int64_t first, const float *k_src, int64_t n_k) {
+    const int64_t kp = S->kp, chunks = whole(n_k, LANES) / LANES, d = B->head_dim;
     const int64_t pw = B->proj_width, hd = B->gate_hidden;
-    /* keys transposed per channel and the gate's key halves transposed, padded keys zero */
-    for (int64_t k = 0; k < n; ++k) {
-        const float *src = S->proj + k * pw;
+    /* keys transposed per channel and the gate's key halves transposed */
+    for (int64_t k = 0; k < n_k; ++k) {
+        const float *src = k_src + k * pw;
         for (int64_t c = 0; c < B->dim; ++c) S->keys_t[c * kp + k] = src[B->k_col + c];
         if (B->mode == 0)
             for (int64_t j = 0; j < hd; ++j) S->gate_t[j * kp + k] = src[B->g_col + j];
     }
     const vi lane = LANE_INDEX;
-    for (int64_t a = first; a < n; ++a) {
-        const float *row = S->proj + a * pw;
+    for (int64_t a = first; a < n_q; ++a) {
+        const float *row = q_src + a * pw;
         if (B->mode == 0) {  /* the pair gate of query a against every key */
             for (int64_t ch = 0; ch < chunks; ++ch) {
-                vf z[4] = {{0}};
-                for (int64_t j = 0; j < hd; ++j) {
-                    vf t = splat(row[B->u_col + j]) + *(const vf *)(S->gate_t + j * kp + ch * LANES);
-                    z[j & 3] += K->gate_w[j] * keep_where(t, t > 0.0f);
+                /* four accumulators in registers (hd is a multiple of 16) */
+                vf z0 = {0}, z1 = {0}, z2 = {0}, z3 = {0};
+                const float *u = row + B->u_col, *g = S->gate_t + ch * LANES;
+                for (int64_t j = 0; j < hd; j += 4) {
+                    vf t0 = splat(u[j]) + *(const vf *)(g + j * kp);
+                    vf t1 = splat(u[j + 1]) + *(const vf *)(g + (j + 1) * kp);
+                    vf t2 = splat(u[j + 2]) + *(const vf *)(g + (j + 2) * kp);
+                    vf t3 = splat(u[j + 3]) + *(const vf *)(g + (j + 3) * kp);
+                    z0 += K->gate_w[j] * keep_where(t0, t0 > 0.0f);
+                    z1 += K->gate_w[j + 1] * keep_where(t1, t1 > 0.0f);
+                    z2 += K->gate_w[j + 2] * keep_where(t2, t2 > 0.0f);
+                    z3 += K->gate_w[j + 3] * keep_where(t3, t3 > 0.0f);
                 }
-                vf logit = (z[0] + z[1]) + (z[2] + z[3]) + K->gate_b[0];
+                vf logit = (z0 + z1) + (z2 + z3) + K->gate_b[0];
                 *(vf *)(S->gate + ch * LANES) = 1.0f / (1.0f + vexp(-logit));
             }
         }
@@ -252,11 +275,16 @@ static void attend(const Branch *B, const Block *K, const Scratch *S, int64_t n,
             const float *kt = S->keys_t + h * d * kp;
             vf tops = splat(-INFINITY);
             for (int64_t ch = 0; ch < chunks; ++ch) {
-                vf part[4] = {{0}};
-                for (int64_t c = 0; c < d; ++c)
-                    part[c & 3] += q[c] * *(const vf *)(kt + c * kp + ch * LANES);
-                vf s = ((part[0] + part[1]) + (part[2] + part[3])) * B->scale;
-                if (B->social) {
+                vf p0 = {0}, p1 = {0}, p2 = {0}, p3 = {0};  /* d is a multiple of 16 */
+                const float *kc = kt + ch * LANES;
+                for (int64_t c = 0; c < d; c += 4) {
+                    p0 += q[c] * *(const vf *)(kc + c * kp);
+                    p1 += q[c + 1] * *(const vf *)(kc + (c + 1) * kp);
+                    p2 += q[c + 2] * *(const vf *)(kc + (c + 2) * kp);
+                    p3 += q[c + 3] * *(const vf *)(kc + (c + 3) * kp);
+                }
+                vf s = ((p0 + p1) + (p2 + p3)) * B->scale;
+                if (B->kind != BRANCH) {
                     s += *(const vf *)(S->key_bias + ch * LANES);
                 } else {
                     vi allowed = (lane + (int32_t)(ch * LANES)) <= (int32_t)a;  /* causal */
@@ -294,28 +322,44 @@ static void attend(const Branch *B, const Block *K, const Scratch *S, int64_t n,
                     mixed = dense;
                 *(vf *)(S->weights + ch * LANES) = mixed;
             }
-            vf o[4] = {{0}};
-            const int64_t keys = B->social ? n : a + 1;
-            for (int64_t k = 0; k < keys; ++k)
-                o[k & 3] += S->weights[k] * *(const vf_load *)(S->proj + k * pw + B->v_col + h * d);
-            *(vf_load *)(out + h * d) = (o[0] + o[1]) + (o[2] + o[3]);
+            /* the value product, 16 channels per vector (d is a multiple of 16), four key
+             * accumulators in registers */
+            const int64_t keys = B->kind != BRANCH ? n_k : a + 1;
+            const float *vals = k_src + B->v_col + h * d, *wt = S->weights;
+            for (int64_t dc = 0; dc < d; dc += LANES) {
+                vf o0 = {0}, o1 = {0}, o2 = {0}, o3 = {0};
+                int64_t k = 0;
+                for (; k + 4 <= keys; k += 4) {
+                    o0 += wt[k] * *(const vf_load *)(vals + k * pw + dc);
+                    o1 += wt[k + 1] * *(const vf_load *)(vals + (k + 1) * pw + dc);
+                    o2 += wt[k + 2] * *(const vf_load *)(vals + (k + 2) * pw + dc);
+                    o3 += wt[k + 3] * *(const vf_load *)(vals + (k + 3) * pw + dc);
+                }
+                for (; k < keys; ++k) o0 += wt[k] * *(const vf_load *)(vals + k * pw + dc);
+                *(vf_load *)(out + h * d + dc) = (o0 + o1) + (o2 + o3);
+            }
         }
     }
 }
 
-/* One agent (or, social, one scene): its kept tokens into S->x, the blocks, the closing norm
- * into `dst` ([D], or [L][D] social). */
+/* One agent (a temporal branch) or one scene (the other kinds): its tokens into S->x, the
+ * blocks, the closing norm into `dst` ([D] for a branch's summary, else [L][D]). */
 static void agent(const Branch *B, const Packed *W, const Scratch *S, int64_t i, float *dst) {
     const int64_t D = B->dim, L = B->length;
     const float *tok = B->tokens + i * B->t_batch;
     const uint8_t *ok = B->valid + i * B->v_batch;
     int64_t n = 0;
-    if (B->social) {  /* every agent, in order; padding is masked as a key */
-        for (int64_t t = 0; t < L; ++t) {
+    if (B->kind != BRANCH) {  /* every token, in order; padding agents are masked as keys */
+        const int64_t keys = B->kind == CROSS ? B->context_len : L;
+        for (int64_t t = 0; t < L; ++t)
             memcpy(S->x + t * D, tok + t * B->t_row, sizeof(float) * (size_t)D);
-            S->key_bias[t] = ok[t * B->v_row] ? 0.0f : -INFINITY;
+        for (int64_t t = 0; t < keys; ++t) S->key_bias[t] = ok[t * B->v_row] ? 0.0f : -INFINITY;
+        for (int64_t t = keys; t < S->kp; ++t) S->key_bias[t] = -INFINITY;
+        if (B->kind == CROSS) {
+            const float *ctx = B->context + i * B->c_batch;
+            for (int64_t t = 0; t < keys; ++t)
+                memcpy(S->ctx + t * D, ctx + t * B->c_row, sizeof(float) * (size_t)D);
         }
-        for (int64_t t = L; t < S->kp; ++t) S->key_bias[t] = -INFINITY;
         n = L;
     } else {
         for (int64_t t = 0; t < L; ++t) {
@@ -333,12 +377,22 @@ static void agent(const Branch *B, const Packed *W, const Scratch *S, int64_t i,
     for (int64_t l = 0; l < B->layers; ++l) {
         const Block *K = B->blocks + l;
         const Packed *P = W + l;
-        const int final = l == B->layers - 1 && !B->social;
+        const int final = l == B->layers - 1 && B->kind == BRANCH;
         layer_norm(S->x, S->s, rows, D, K->norm_q_w, K->norm_q_b, B->eps_q);
-        if (!final) {
+        if (B->kind == CROSS) {  /* queries from the modes, keys and values from the agents */
+            const int64_t kc = B->k_col, pw = B->proj_width, nk = B->context_len;
+            const int64_t ctx_rows = whole(nk, 4);
+            layer_norm(S->ctx, S->cs, ctx_rows, D, K->norm_kv_w, K->norm_kv_b, B->eps_q);
+            gemm(S->s, D, rows, D, P->proj, pw, K->proj_b, kc, S->proj, pw, PLAIN);
+            gemm(S->cs, D, ctx_rows, D, P->proj + kc, pw, K->proj_b + kc, pw - kc,
+                 S->cproj + kc, pw, PLAIN);
+            attend(B, K, S, S->proj, n, 0, S->cproj, nk);
+        } else if (!final) {
             gemm(S->s, D, rows, D, P->proj, B->proj_width, K->proj_b, B->proj_width, S->proj,
                  B->proj_width, PLAIN);
-            attend(B, K, S, n, 0);
+            attend(B, K, S, S->proj, n, 0, S->proj, n);
+        }
+        if (!final) {
             gemm(S->heads, D, rows, D, P->out, D, K->out_b, D, S->x, D, ADD);
             layer_norm(S->x, S->s, rows, D, K->norm_ff_w, K->norm_ff_b, B->eps_ff);
             gemm(S->s, D, rows, D, P->up, B->ffn, K->up_b, B->ffn, S->hidden, B->ffn, GELU);
@@ -352,41 +406,68 @@ static void agent(const Branch *B, const Packed *W, const Scratch *S, int64_t i,
              PLAIN);
         gemm(S->s + last * D, D, 1, D, P->proj, pw, K->proj_b, kc, S->proj + last * pw, pw,
              PLAIN);
-        attend(B, K, S, n, last);
+        attend(B, K, S, S->proj, n, last, S->proj, n);
         float *xs = S->x + last * D;
         gemm(S->heads, D, 1, D, P->out, D, K->out_b, D, xs, D, ADD);
         layer_norm(xs, S->s, 1, D, K->norm_ff_w, K->norm_ff_b, B->eps_ff);
         gemm(S->s, D, 1, D, P->up, B->ffn, K->up_b, B->ffn, S->hidden, B->ffn, GELU);
         gemm(S->hidden, B->ffn, 1, B->ffn, P->down, D, K->down_b, D, xs, D, ADD);
     }
-    if (B->social)
+    if (B->kind != BRANCH)
         layer_norm(S->x, dst, n, D, B->norm_w, B->norm_b, B->eps_out);
     else
         layer_norm(S->x + last * D, dst, 1, D, B->norm_w, B->norm_b, B->eps_out);
 }
 
-/* dst[k][o] = w[o][k] for the 16 rows o0 .. o0 + 15 of w [out][in]: each step of k writes
- * one whole cache line of dst and reads the next element of 16 rows (16 sequential streams) */
-static void transpose_rows(const float *w, int64_t out, int64_t in, int64_t o0, float *dst) {
-    const float *rows = w + o0 * in;
-    for (int64_t k = 0; k < in; ++k) {
-        float *line = dst + k * out + o0;
-        for (int64_t o = 0; o < LANES; ++o) line[o] = rows[o * in + k];
-    }
+/* The 16 x 16 block at `src` (rows ld_src apart) transposed into `dst` (rows ld_dst apart):
+ * four rounds of exchanging the off-diagonal sub-blocks of size 8, 4, 2 and 1 between row
+ * pairs, two two-vector shuffles per pair and round, all in registers. */
+static void transpose16(const float *src, int64_t ld_src, float *dst, int64_t ld_dst) {
+    vf r[LANES];
+    for (int i = 0; i < LANES; ++i) r[i] = *(const vf_load *)(src + i * ld_src);
+#define ROUND(s, lo, hi)                                                      \
+    for (int i = 0; i < LANES; ++i)                                           \
+        if (!(i & (s))) {                                                     \
+            const vf a = r[i], b = r[i + (s)];                                \
+            r[i] = __builtin_shuffle(a, b, (vi)lo);                           \
+            r[i + (s)] = __builtin_shuffle(a, b, (vi)hi);                     \
+        }
+    ROUND(8, ((vi){0, 1, 2, 3, 4, 5, 6, 7, 16, 17, 18, 19, 20, 21, 22, 23}),
+          ((vi){8, 9, 10, 11, 12, 13, 14, 15, 24, 25, 26, 27, 28, 29, 30, 31}))
+    ROUND(4, ((vi){0, 1, 2, 3, 16, 17, 18, 19, 8, 9, 10, 11, 24, 25, 26, 27}),
+          ((vi){4, 5, 6, 7, 20, 21, 22, 23, 12, 13, 14, 15, 28, 29, 30, 31}))
+    ROUND(2, ((vi){0, 1, 16, 17, 4, 5, 20, 21, 8, 9, 24, 25, 12, 13, 28, 29}),
+          ((vi){2, 3, 18, 19, 6, 7, 22, 23, 10, 11, 26, 27, 14, 15, 30, 31}))
+    ROUND(1, ((vi){0, 16, 2, 18, 4, 20, 6, 22, 8, 24, 10, 26, 12, 28, 14, 30}),
+          ((vi){1, 17, 3, 19, 5, 21, 7, 23, 9, 25, 11, 27, 13, 29, 15, 31}))
+#undef ROUND
+    for (int i = 0; i < LANES; ++i) *(vf_load *)(dst + i * ld_dst) = r[i];
 }
 
-/* The branch's summary states [count][D] (social: every token's state, [count][L][D]) into
- * `out`; nonzero if a buffer could not be had. */
+/* dst[k][o] = w[o][k] for the 16 rows o0 .. o0 + 15 of w [out][in] (in a multiple of 16) */
+static void transpose_rows(const float *w, int64_t out, int64_t in, int64_t o0, float *dst) {
+    for (int64_t k = 0; k < in; k += LANES) transpose16(w + o0 * in + k, in, dst + k * out + o0, out);
+}
+
+/* The branch's summary states [count][D] (the other kinds: every token's state,
+ * [count][L][D]) into `out`; nonzero if a buffer could not be had. */
 int mfp_temporal_branch_forward(const Branch *B, float *out, int threads) {
     const int64_t D = B->dim, F = B->ffn, pw = B->proj_width, layers = B->layers;
     const int64_t per_block = whole(D * pw, LANES) + whole(D * D, LANES) + 2 * whole(D * F, LANES);
-    float *packed = aligned_alloc(4 * LANES, sizeof(float) * (size_t)(per_block * layers));
-    Packed *W = malloc(sizeof(Packed) * (size_t)layers);
-    if (packed == NULL || W == NULL) {
+    /* the packed weights live in a buffer of the calling thread, kept between calls (a fresh
+     * allocation of this size is a fresh mapping, whose page faults cost as much as the
+     * packing); concurrent callers each have their own */
+    static __thread float *packed = NULL;
+    static __thread int64_t capacity = 0;
+    if (capacity < per_block * layers) {
         free(packed);
-        free(W);
-        return 1;
+        capacity = 0;
+        packed = aligned_alloc(4 * LANES, sizeof(float) * (size_t)(per_block * layers));
+        if (packed == NULL) return 1;
+        capacity = per_block * layers;
     }
+    Packed *W = malloc(sizeof(Packed) * (size_t)layers);
+    if (W == NULL) return 1;
     for (int64_t l = 0; l < layers; ++l) {
         float *at = packed + l * per_block;
         W[l].proj = at;
@@ -420,11 +501,10 @@ int mfp_temporal_branch_forward(const Branch *B, float *out, int threads) {
                 failed = 1;
                 continue;
             }
-            agent(B, W, &S, i, out + i * B->dim * (B->social ? B->length : 1));
+            agent(B, W, &S, i, out + i * B->dim * (B->kind != BRANCH ? B->length : 1));
         }
         free(buf);
     }
-    free(packed);
     free(W);
     return failed;
 }

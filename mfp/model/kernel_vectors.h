@@ -15,7 +15,9 @@ typedef float vf_unaligned __attribute__((vector_size(4 * LANES), aligned(4)));
 
 #define LANE_INDEX {0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15}
 
-static inline vf splat(float x) { return (vf){0} + x; }
+/* x in every lane: one broadcast (`(vf){0} + x` would add 0.0f first, which the compiler must
+ * keep because it turns -0.0f into +0.0f) */
+static inline vf splat(float x) { return (vf){x, x, x, x, x, x, x, x, x, x, x, x, x, x, x, x}; }
 
 static inline vf keep_where(vf x, vi mask) { return (vf)((vi)x & mask); }
 

@@ -341,7 +341,7 @@ class _BranchBlock(ctypes.Structure):
 
     _fields_ = [(name, ctypes.c_void_p) for name in (
         "norm_q_w", "norm_q_b", "proj_w", "proj_b", "gate_w", "gate_b", "mix", "out_w", "out_b",
-        "norm_ff_w", "norm_ff_b", "up_w", "up_b", "down_w", "down_b")]
+        "norm_ff_w", "norm_ff_b", "up_w", "up_b", "down_w", "down_b", "norm_kv_w", "norm_kv_b")]
 
 
 class _Branch(ctypes.Structure):
@@ -350,80 +350,124 @@ class _Branch(ctypes.Structure):
     _fields_ = [(name, ctypes.c_int64) for name in (
         "count", "length", "dim", "heads", "head_dim", "gate_hidden", "ffn", "layers",
         "proj_width", "u_col", "q_col", "k_col", "v_col", "g_col")] + [
-        ("mode", ctypes.c_int32), ("social", ctypes.c_int32)] + [(name, ctypes.c_float) for name in (
+        ("mode", ctypes.c_int32), ("kind", ctypes.c_int32)] + [(name, ctypes.c_float) for name in (
             "scale", "eps_q", "eps_ff", "eps_out")] + [
         ("tokens", ctypes.c_void_p), ("t_batch", ctypes.c_int64), ("t_row", ctypes.c_int64),
         ("valid", ctypes.c_void_p), ("v_batch", ctypes.c_int64), ("v_row", ctypes.c_int64)] + [
         (name, ctypes.c_void_p) for name in ("pos", "summary", "norm_w", "norm_b")] + [
-        ("blocks", ctypes.POINTER(_BranchBlock))]
+        ("blocks", ctypes.POINTER(_BranchBlock)), ("context", ctypes.c_void_p)] + [
+        (name, ctypes.c_int64) for name in ("c_batch", "c_row", "context_len")]
+
+_KINDS = {"branch": 0, "social": 1, "cross": 2}
 
 
-def _fits_branch(block) -> bool:
-    """Whether the kernel covers this AttentionBlock: self-attention, widths in whole 16-lane
-    vectors, fp32 contiguous weights, the standard FFN (Linear -> GELU -> Dropout -> Linear)."""
+def _fits_branch(block, cross: bool) -> bool:
+    """Whether the kernel covers this AttentionBlock: self-attention (or cross-attention where
+    `cross`), widths in whole 16-lane vectors, fp32 contiguous weights, the standard FFN
+    (Linear -> GELU -> Dropout -> Linear)."""
     attn = block.attn
     up, act, _, down = block.ffn
     hidden = attn.gate_hidden if attn.mode == "selective" else 0
-    return (block.norm_kv is None and type(act) is torch.nn.GELU and act.approximate == "none"
+    plain = [block.norm_q, block.norm_ff, attn.out, up, down, *attn.self_proj.layers,
+             *([attn.gate_out] if attn.mode == "selective" else []),
+             *([block.norm_kv] if cross else [])]
+    return ((block.norm_kv is not None) == cross and type(act) is torch.nn.GELU
+            and act.approximate == "none"
+            # plain layers: their parameters sit in their parameter dicts (_block_pointers)
+            and all(type(m) in (torch.nn.Linear, torch.nn.LayerNorm) for m in plain)
             and all(n % 16 == 0 for n in (attn.dim, attn.head_dim, up.out_features, hidden))
             and all(p.dtype == torch.float32 and p.is_contiguous() for p in block.parameters()))
 
 
 def stack_eligible(stack, tokens: Tensor) -> bool:
-    """Whether `temporal_branch` / `social_stack` can run `stack` (a TemporalBranch or a
-    SocialEncoder) on `tokens`: eager CPU fp32 inference (no autograd, eval mode: no dropout)
-    with the library built, at least one block, and every block in the kernel's shapes
-    (`_fits_branch`, checked once per module)."""
+    """Whether `temporal_branch` / `social_stack` / `mode_stack` can run `stack` (a
+    TemporalBranch, SocialEncoder or ModeQueryDecoder) on `tokens`: eager CPU fp32 inference
+    (no autograd, eval mode: no dropout) with the library built, at least one block, and every
+    block in the kernel's shapes (`_fits_branch`, checked once per module)."""
     if torch.is_grad_enabled() or stack.training or not stack.blocks or not eligible(tokens):
         return False
     fits = stack.__dict__.get("_native_fits")
     if fits is None:
+        cross = stack.blocks[0].norm_kv is not None
         eps = {(block.norm_q.eps, block.norm_ff.eps) for block in stack.blocks}
-        fits = len(eps) == 1 and all(_fits_branch(block) for block in stack.blocks)
+        eps |= {(block.norm_kv.eps, block.norm_ff.eps) for block in stack.blocks if cross}
+        fits = len(eps) == 1 and all(_fits_branch(block, cross) for block in stack.blocks)
         stack.__dict__["_native_fits"] = fits
     return fits
 
 
-def _block_struct(block) -> tuple[_BranchBlock, Tensor | None]:
-    from mfp.model.fused import weight_and_bias  # (fused imports nothing of this module)
+def _block_pointers(stack) -> list[int]:
+    """The kernel's `Block` of every block of `stack`, as one flat list of addresses. Where
+    each parameter lives (its module's parameter dict and name) is listed once per module;
+    each call reads the parameter found there now (a replaced or re-seated parameter is
+    followed) and the stacked projection from `PackedLinear.packed()` (which re-stacks where
+    its layers no longer share storage)."""
+    listed = stack.__dict__.get("_native_params")
+    if listed is None:
+        def places(*modules) -> list[tuple[dict | None, str]]:
+            return [(None if m is None else m._parameters, name)
+                    for m in modules for name in ("weight", "bias")]
 
-    attn = block.attn
-    up, _, _, down = block.ffn
-    proj_w, proj_b = attn.self_proj.packed()
-    gate_w, gate_b = weight_and_bias(attn.gate_out) if attn.mode == "selective" else (None, None)
-    mix = attn.mix_logits.softmax(dim=0) if attn.mode == "weighted" else None
-    tensors = (*weight_and_bias(block.norm_q), proj_w, proj_b, gate_w, gate_b, mix,
-               *weight_and_bias(attn.out), *weight_and_bias(block.norm_ff),
-               *weight_and_bias(up), *weight_and_bias(down))
-    return _BranchBlock(*map(_pointer, tensors)), mix
+        listed = []
+        for block in stack.blocks:
+            attn = block.attn
+            up, _, _, down = block.ffn
+            listed.append((places(block.norm_q), attn,
+                           places(attn.gate_out if attn.mode == "selective" else None),
+                           places(attn.out, block.norm_ff, up, down, block.norm_kv)))
+        stack.__dict__["_native_params"] = listed
+
+    def address(place) -> int:
+        params, name = place
+        return 0 if params is None else params[name].data_ptr()
+
+    addresses: list[int] = []
+    for norm_q, attn, gate, rest in listed:
+        proj_w, proj_b = attn.self_proj.packed()
+        mix = 0
+        if attn.mode == "weighted":
+            # (w_1, w_2) = softmax(logits), recomputed each call and kept on the layer until
+            # the next one, so its address stays valid during this call
+            attn.__dict__["_native_mix"] = weights = attn.mix_logits.softmax(dim=0)
+            mix = weights.data_ptr()
+        addresses += [*map(address, norm_q), proj_w.data_ptr(), proj_b.data_ptr(),
+                      *map(address, gate), mix, *map(address, rest)]
+    return addresses
 
 
-def _run_stack(stack, tokens: Tensor, valid: Tensor, social: bool) -> Tensor:
+def _run_stack(stack, tokens: Tensor, valid: Tensor, kind: str,
+               context: Tensor | None = None) -> Tensor:
     """One kernel call for the attention stack of `stack` (see branch_kernel.c)."""
     first = stack.blocks[0]
     attn = first.attn
     gated = attn.mode == "selective"
     hidden, dim = (attn.gate_hidden if gated else 0), attn.dim
-    structs, keep = zip(*(_block_struct(block) for block in stack.blocks), strict=True)
-    blocks = (_BranchBlock * len(structs))(*structs)
+    addresses = _block_pointers(stack)
+    layers = len(stack.blocks)
+    blocks = (ctypes.c_void_p * len(addresses))(*addresses)  # layout of `Block[layers]`
     if tokens.stride(2) != 1:
         tokens = tokens.contiguous()
+    if context is not None and context.stride(2) != 1:
+        context = context.contiguous()
     valid = valid.to(torch.bool)
-    n, length = valid.shape
+    n, length = tokens.shape[0], tokens.shape[1]
+    branch = kind == "branch"
     norm = stack.norm
     problem = _Branch(
         n, length, dim, attn.heads, attn.head_dim, hidden, first.ffn[0].out_features,
-        len(structs), 2 * hidden + 3 * dim, 0, hidden, hidden + dim, hidden + 2 * dim,
-        hidden + 3 * dim, BRANCH_MODES[attn.mode], int(social), attn.scale, first.norm_q.eps,
+        layers, 2 * hidden + 3 * dim, 0, hidden, hidden + dim, hidden + 2 * dim,
+        hidden + 3 * dim, BRANCH_MODES[attn.mode], _KINDS[kind], attn.scale, first.norm_q.eps,
         first.norm_ff.eps, norm.eps, tokens.data_ptr(), tokens.stride(0), tokens.stride(1),
         valid.data_ptr(), valid.stride(0), valid.stride(1),
-        0 if social else stack.pos.data_ptr(), 0 if social else stack.summary.data_ptr(),
-        norm.weight.data_ptr(), norm.bias.data_ptr(), blocks)
-    out = tokens.new_empty((n, length, dim) if social else (n, dim))
+        stack.pos.data_ptr() if branch else 0, stack.summary.data_ptr() if branch else 0,
+        norm.weight.data_ptr(), norm.bias.data_ptr(),
+        ctypes.cast(blocks, ctypes.POINTER(_BranchBlock)), _pointer(context),
+        *((context.stride(0), context.stride(1), context.shape[1]) if context is not None
+          else (0, 0, 0)))
+    out = tokens.new_empty((n, dim) if branch else (n, length, dim))
     if _library.mfp_temporal_branch_forward(ctypes.byref(problem), out.data_ptr(),
                                             torch.get_num_threads()):
         raise MemoryError("the attention-stack kernel could not allocate its buffers")
-    del keep  # the weighted mode's mix weights, alive until the call returned
     return out
 
 
@@ -431,11 +475,19 @@ def temporal_branch(branch, tokens: Tensor, valid: Tensor) -> Tensor:
     """`branch.forward(tokens, valid)` of a TemporalBranch in one kernel call (see
     branch_kernel.c): tokens [N, L, D] fp32 with unit stride along D, valid [N, L] bool ->
     the summary states [N, D]. Call only where `stack_eligible`."""
-    return _run_stack(branch, tokens, valid, social=False)
+    return _run_stack(branch, tokens, valid, "branch")
 
 
 def social_stack(encoder, nodes: Tensor, agent_mask: Tensor) -> Tensor:
     """`encoder.forward(nodes, agent_mask)` of a SocialEncoder in one kernel call: nodes
     [B, A, D] fp32 with unit stride along D, agent_mask [B, A] bool (every scene with at least
     one real agent) -> [B, A, D]. Call only where `stack_eligible`."""
-    return _run_stack(encoder, nodes, agent_mask, social=True)
+    return _run_stack(encoder, nodes, agent_mask, "social")
+
+
+def mode_stack(decoder, queries: Tensor, nodes: Tensor, agent_mask: Tensor) -> Tensor:
+    """The blocks and closing norm of a ModeQueryDecoder in one kernel call: queries
+    [B, K, D] (the learnt queries plus the anchor), nodes [B, A, D], agent_mask [B, A] bool
+    (every scene with at least one real agent) -> E_a [B, K, D]. Call only where
+    `stack_eligible`."""
+    return _run_stack(decoder, queries, agent_mask, "cross", context=nodes)

@@ -98,9 +98,11 @@ class ModeQueryDecoder(nn.Module):
     def forward(self, nodes: Tensor, agent_mask: Tensor, anchor: Tensor,
                 mask: AttentionMask | None = None) -> Tensor:
         """`mask`: `build_attention_mask(agent_mask)`, when the caller shares one."""
+        q = self.queries + anchor.unsqueeze(1)
+        if native.stack_eligible(self, q):  # eager CPU inference: one kernel call
+            return native.mode_stack(self, q, nodes, agent_mask)
         if mask is None:
             mask = build_attention_mask(agent_mask, heads=_heads(self.blocks))
-        q = self.queries + anchor.unsqueeze(1)
         for block in self.blocks:
             q = block(q, mask, context=nodes)
         return layer_norm(q, self.norm)

@@ -9,7 +9,7 @@ import torch
 
 from mfp.data.batch import collate_scenes
 from mfp.model import MFPNet, native
-from mfp.model.spatial import SocialEncoder
+from mfp.model.spatial import ModeQueryDecoder, SocialEncoder
 from mfp.model.temporal import TemporalBranch
 
 pytestmark = pytest.mark.skipif(native.unavailable() is not None,
@@ -104,9 +104,10 @@ def test_it_runs_only_in_eager_inference(monkeypatch) -> None:
     assert calls == [1]
 
 
-def test_weights_written_through_data_are_read_on_the_next_call() -> None:
+def test_changed_weights_are_read_on_the_next_call() -> None:
     """Weight averaging swaps parameters through `.data` (no version counter sees it): the
-    kernel packs the weights on every call, so the next call computes with the new ones."""
+    kernel packs the weights on every call and reads each parameter from its module, so the
+    next call computes with the new ones, whichever way they changed."""
     br = branch("selective", 10, 2)
     tokens, valid = torch.randn(5, 10, 64), observed(5, 10)
     with torch.inference_mode():
@@ -116,6 +117,14 @@ def test_weights_written_through_data_are_read_on_the_next_call() -> None:
     fused, composed = kernel_and_composed(br, tokens, valid)
     assert (fused - before).abs().max() > 1e-3
     torch.testing.assert_close(fused, composed, atol=2e-5, rtol=1e-5)
+    # a parameter replaced by another object (load_state_dict(assign=True) does this), and
+    # one given new storage
+    out = br.blocks[0].attn.out
+    out.weight = torch.nn.Parameter(out.weight.detach() * 1.5)
+    br.blocks[1].ffn[0].bias.data = br.blocks[1].ffn[0].bias.data + 0.3
+    fused_again, composed_again = kernel_and_composed(br, tokens, valid)
+    assert (fused_again - fused).abs().max() > 1e-3
+    torch.testing.assert_close(fused_again, composed_again, atol=2e-5, rtol=1e-5)
 
 
 def test_the_thread_count_does_not_change_the_result() -> None:
@@ -133,11 +142,11 @@ def test_the_thread_count_does_not_change_the_result() -> None:
     assert torch.equal(outs[0], outs[1]) and torch.equal(outs[0], outs[2])
 
 
-def test_the_network_uses_it_for_both_branches_and_the_social_stack(monkeypatch, scene) -> None:
-    """One call per temporal branch and one for the social stack in an eager inference
-    forward, and the network's outputs equal the composed ones."""
+def test_the_network_uses_it_for_every_attention_stack(monkeypatch, scene) -> None:
+    """One call per temporal branch, one for the social stack and one for the mode queries in
+    an eager inference forward, and the network's outputs equal the composed ones."""
     calls = []
-    for name in ("temporal_branch", "social_stack"):
+    for name in ("temporal_branch", "social_stack", "mode_stack"):
         real = getattr(native, name)
         monkeypatch.setattr(native, name,
                             lambda *a, real=real, **k: calls.append(a[0]) or real(*a, **k))
@@ -150,7 +159,7 @@ def test_the_network_uses_it_for_both_branches_and_the_social_stack(monkeypatch,
             composed = net(batch)
         finally:
             native.set_native(previous)
-    assert calls == [net.temporal.points, net.temporal.trends, net.social]
+    assert calls == [net.temporal.points, net.temporal.trends, net.social, net.modes]
     for key in composed:
         torch.testing.assert_close(fused[key], composed[key], atol=1e-4, rtol=1e-5)
 
@@ -180,6 +189,37 @@ def test_the_social_stack_equals_the_composed_blocks(mode, agents) -> None:
         previous = native.set_native(False)
         try:
             composed = encoder(nodes, agent_mask)
+        finally:
+            native.set_native(previous)
+    torch.testing.assert_close(fused, composed, atol=2e-5, rtol=1e-5)
+
+
+@pytest.mark.parametrize("mode", MODES)
+@pytest.mark.parametrize(("modes", "agents"), [(6, 1), (6, 17), (10, 40), (1, 5)])
+def test_the_mode_query_stack_equals_the_composed_blocks(mode, modes, agents) -> None:
+    """ModeQueryDecoder in one call: the queries attend to the real agents of their scene
+    (padding masked) through each block's own context LayerNorm."""
+    torch.manual_seed(modes + agents)
+    decoder = ModeQueryDecoder(64, modes, 4, 2, mode, dropout=0.1).eval()
+    with torch.no_grad():
+        for block in decoder.blocks:
+            if mode == "selective":
+                block.attn.gate_out.weight.normal_(std=0.7)
+                block.attn.gate_out.bias.normal_(std=0.5)
+            if mode == "weighted":
+                block.attn.mix_logits.copy_(torch.tensor([0.4, -0.3]))
+            block.norm_kv.weight.normal_(1.0, 0.2)
+            block.norm_kv.bias.normal_(std=0.2)
+    nodes = torch.randn(3, agents, 64)
+    agent_mask = torch.ones(3, agents, dtype=torch.bool)
+    agent_mask[1, agents // 2 + 1:] = False
+    agent_mask[2, 1:] = False
+    with torch.inference_mode():
+        assert native.stack_eligible(decoder, nodes)
+        fused = decoder(nodes, agent_mask, anchor=nodes[:, 0])
+        previous = native.set_native(False)
+        try:
+            composed = decoder(nodes, agent_mask, anchor=nodes[:, 0])
         finally:
             native.set_native(previous)
     torch.testing.assert_close(fused, composed, atol=2e-5, rtol=1e-5)

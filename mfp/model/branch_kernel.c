@@ -118,7 +118,7 @@ static inline vf verf(vf x) {
 
 static inline vf vgelu(vf x) { return 0.5f * x * (1.0f + verf(x * 0.70710678118654752f)); }
 
-enum { PLAIN = 0, GELU = 1, ADD = 2 };
+enum { PLAIN = 0, GELU = 1, ADD = 2, RELU = 4 };
 
 /* y[r][c] (=, or += with ADD) act(sum_k x[r][k] w[k][c] + b[c]) for R rows and C vectors of
  * columns: the accumulators stay in registers for the whole k loop. */
@@ -147,6 +147,7 @@ static inline __attribute__((always_inline)) void tile(
         for (int c = 0; c < C; ++c) {
             vf v = acc[r][c];
             if (flags & GELU) v = vgelu(v);
+            if (flags & RELU) v = keep_where(v, v > 0.0f);
             vf_load *dst = (vf_load *)(y + r * ldy + c * LANES);
             *dst = (flags & ADD) ? *dst + v : v;
         }
@@ -344,16 +345,16 @@ static void attend(const Branch *B, const Block *K, const Scratch *S, const floa
 
 /* One agent (a temporal branch) or one scene (the other kinds): its tokens into S->x, the
  * blocks, the closing norm into `dst` ([D] for a branch's summary, else [L][D]). */
-static void agent(const Branch *B, const Packed *W, const Scratch *S, int64_t i, float *dst) {
+static void agent(const Branch *B, const Packed *W, const Scratch *S, int64_t i,
+                  const float *tok, int64_t t_row, const uint8_t *ok, int64_t v_row,
+                  float *dst) {
     const int64_t D = B->dim, L = B->length;
-    const float *tok = B->tokens + i * B->t_batch;
-    const uint8_t *ok = B->valid + i * B->v_batch;
     int64_t n = 0;
     if (B->kind != BRANCH) {  /* every token, in order; padding agents are masked as keys */
         const int64_t keys = B->kind == CROSS ? B->context_len : L;
         for (int64_t t = 0; t < L; ++t)
-            memcpy(S->x + t * D, tok + t * B->t_row, sizeof(float) * (size_t)D);
-        for (int64_t t = 0; t < keys; ++t) S->key_bias[t] = ok[t * B->v_row] ? 0.0f : -INFINITY;
+            memcpy(S->x + t * D, tok + t * t_row, sizeof(float) * (size_t)D);
+        for (int64_t t = 0; t < keys; ++t) S->key_bias[t] = ok[t * v_row] ? 0.0f : -INFINITY;
         for (int64_t t = keys; t < S->kp; ++t) S->key_bias[t] = -INFINITY;
         if (B->kind == CROSS) {
             const float *ctx = B->context + i * B->c_batch;
@@ -363,8 +364,8 @@ static void agent(const Branch *B, const Packed *W, const Scratch *S, int64_t i,
         n = L;
     } else {
         for (int64_t t = 0; t < L; ++t) {
-            if (!ok[t * B->v_row]) continue;
-            const float *src = tok + t * B->t_row;
+            if (!ok[t * v_row]) continue;
+            const float *src = tok + t * t_row;
             for (int64_t c = 0; c < D; ++c) S->x[n * D + c] = src[c] + B->pos[t * D + c];
             ++n;
         }
@@ -449,50 +450,102 @@ static void transpose_rows(const float *w, int64_t out, int64_t in, int64_t o0, 
     for (int64_t k = 0; k < in; k += LANES) transpose16(w + o0 * in + k, in, dst + k * out + o0, out);
 }
 
+/* One matrix to pack: dst[k][o] = src[o][k] for src [out][in] (PyTorch's Linear weight), or,
+ * with `copy`, dst = src [out][in] with `pad` zero rows appended. */
+typedef struct {
+    const float *src;
+    int64_t out, in, pad;
+    float *dst;
+    int copy;
+} Pack;
+
+/* The slices of a pack the threads share: 16 output rows each where both sides are whole
+ * vectors, else the whole matrix at once (small ones: the embedding's first layer). */
+static int64_t pack_slices(const Pack *p) {
+    return (!p->copy && p->out % LANES == 0 && p->in % LANES == 0) ? p->out / LANES : 1;
+}
+
+static void pack_slice(const Pack *p, int64_t slice) {
+    if (p->copy) {
+        memcpy(p->dst, p->src, sizeof(float) * (size_t)(p->out * p->in));
+        memset(p->dst + p->out * p->in, 0, sizeof(float) * (size_t)(p->pad * p->in));
+    } else if (pack_slices(p) > 1) {
+        transpose_rows(p->src, p->out, p->in, slice * LANES, p->dst);
+    } else {
+        for (int64_t o = 0; o < p->out; ++o)
+            for (int64_t k = 0; k < p->in; ++k) p->dst[k * p->out + o] = p->src[o * p->in + k];
+    }
+}
+
+/* Every slice of `packs`, shared by the threads of the enclosing parallel region. */
+static void run_packs(const Pack *packs, int64_t n) {
+    int64_t total = 0;
+    for (int64_t j = 0; j < n; ++j) total += pack_slices(packs + j);
+#pragma omp for schedule(static)
+    for (int64_t job = 0; job < total; ++job) {
+        int64_t j = 0, slice = job;
+        while (slice >= pack_slices(packs + j)) slice -= pack_slices(packs + j++);
+        pack_slice(packs + j, slice);
+    }
+}
+
+/* A buffer of at least `floats` floats owned by the calling thread and kept between calls (a
+ * fresh allocation of this size is a fresh mapping, whose page faults cost as much as the
+ * packing); concurrent callers each have their own. NULL if it cannot be had. */
+static float *workspace(int64_t floats) {
+    static __thread float *buffer = NULL;
+    static __thread int64_t capacity = 0;
+    if (capacity < floats) {
+        free(buffer);
+        capacity = 0;
+        buffer = aligned_alloc(4 * LANES, sizeof(float) * (size_t)whole(floats, LANES));
+        if (buffer == NULL) return NULL;
+        capacity = floats;
+    }
+    return buffer;
+}
+
+/* Lays out the packed weights of B's blocks from `at` (NULL: only counts) into W, appends
+ * their packs to `packs` (NULL: only counts) and returns the floats they take. */
+static int64_t branch_packs(const Branch *B, float *at, Packed *W, Pack *packs, int64_t *n) {
+    const int64_t D = B->dim, F = B->ffn, pw = B->proj_width;
+    const int64_t sizes[4] = {whole(D * pw, LANES), whole(D * D, LANES), whole(D * F, LANES),
+                              whole(D * F, LANES)};
+    int64_t used = 0;
+    for (int64_t l = 0; l < B->layers; ++l) {
+        const Block *K = B->blocks + l;
+        float *dst[4];
+        for (int m = 0; m < 4; ++m) {
+            dst[m] = at != NULL ? at + used : NULL;
+            used += sizes[m];
+        }
+        if (packs == NULL) continue;
+        W[l] = (Packed){dst[0], dst[1], dst[2], dst[3]};
+        packs[(*n)++] = (Pack){K->proj_w, pw, D, 0, dst[0], 0};
+        packs[(*n)++] = (Pack){K->out_w, D, D, 0, dst[1], 0};
+        packs[(*n)++] = (Pack){K->up_w, F, D, 0, dst[2], 0};
+        packs[(*n)++] = (Pack){K->down_w, D, F, 0, dst[3], 0};
+    }
+    return used;
+}
+
 /* The branch's summary states [count][D] (the other kinds: every token's state,
  * [count][L][D]) into `out`; nonzero if a buffer could not be had. */
 int mfp_temporal_branch_forward(const Branch *B, float *out, int threads) {
-    const int64_t D = B->dim, F = B->ffn, pw = B->proj_width, layers = B->layers;
-    const int64_t per_block = whole(D * pw, LANES) + whole(D * D, LANES) + 2 * whole(D * F, LANES);
-    /* the packed weights live in a buffer of the calling thread, kept between calls (a fresh
-     * allocation of this size is a fresh mapping, whose page faults cost as much as the
-     * packing); concurrent callers each have their own */
-    static __thread float *packed = NULL;
-    static __thread int64_t capacity = 0;
-    if (capacity < per_block * layers) {
-        free(packed);
-        capacity = 0;
-        packed = aligned_alloc(4 * LANES, sizeof(float) * (size_t)(per_block * layers));
-        if (packed == NULL) return 1;
-        capacity = per_block * layers;
+    float *packed = workspace(branch_packs(B, NULL, NULL, NULL, NULL));
+    Packed *W = malloc(sizeof(Packed) * (size_t)B->layers);
+    Pack *packs = malloc(sizeof(Pack) * (size_t)(4 * B->layers));
+    int64_t n_packs = 0;
+    if (packed == NULL || W == NULL || packs == NULL) {
+        free(W);
+        free(packs);
+        return 1;
     }
-    Packed *W = malloc(sizeof(Packed) * (size_t)layers);
-    if (W == NULL) return 1;
-    for (int64_t l = 0; l < layers; ++l) {
-        float *at = packed + l * per_block;
-        W[l].proj = at;
-        W[l].out = at += whole(D * pw, LANES);
-        W[l].up = at += whole(D * D, LANES);
-        W[l].down = at + whole(D * F, LANES);
-    }
-    /* the packing jobs: (block, matrix, a range of 16 output rows) */
-    const int64_t slices[4] = {pw / LANES, D / LANES, F / LANES, D / LANES};
-    const int64_t per_layer = slices[0] + slices[1] + slices[2] + slices[3];
+    branch_packs(B, packed, W, packs, &n_packs);
     int failed = 0;
 #pragma omp parallel num_threads(threads) reduction(| : failed)
     {
-#pragma omp for schedule(static)
-        for (int64_t job = 0; job < layers * per_layer; ++job) {
-            const Block *K = B->blocks + job / per_layer;
-            const Packed *P = W + job / per_layer;
-            int64_t j = job % per_layer, m = 0;
-            while (j >= slices[m]) j -= slices[m++];
-            const int64_t o0 = j * LANES;
-            if (m == 0) transpose_rows(K->proj_w, pw, D, o0, P->proj);
-            else if (m == 1) transpose_rows(K->out_w, D, D, o0, P->out);
-            else if (m == 2) transpose_rows(K->up_w, F, D, o0, P->up);
-            else transpose_rows(K->down_w, D, F, o0, P->down);
-        }
+        run_packs(packs, n_packs);
         Scratch S;
         float *buf = scratch(B, &S);
 #pragma omp for schedule(static)
@@ -501,10 +554,230 @@ int mfp_temporal_branch_forward(const Branch *B, float *out, int threads) {
                 failed = 1;
                 continue;
             }
-            agent(B, W, &S, i, out + i * B->dim * (B->kind != BRANCH ? B->length : 1));
+            agent(B, W, &S, i, B->tokens + i * B->t_batch, B->t_row, B->valid + i * B->v_batch,
+                  B->v_row, out + i * B->dim * (B->kind != BRANCH ? B->length : 1));
         }
         free(buf);
     }
     free(W);
+    free(packs);
+    return failed;
+}
+
+/* ---- the per-agent encoder: MFPNet.encode_agents in one call ------------------------------
+ *
+ * Per agent (mfp/model/network.py, frequency.py, trend.py, temporal.py):
+ *     filled = the history with each unobserved step replaced by the last earlier observation
+ *              (the first observation before it)                     fill_unobserved
+ *     e = W_2 ReLU(W_1 filled + b_1) + b_2                [T][C]    HistoryEmbedding
+ *     X = DFT e; gates = softmax(W_g |X_norm| + b_g);                MoEFrequencyFilter
+ *     e_out = (P_dc + sum_n gates_n P_n) e                [T][C]    (skipped without a filter)
+ *     z_p = the points branch on (e_out, observed)        [D]
+ *     windows = the steps of each trend window, concatenated [N_p][P C]; valid if any is observed
+ *     z_t = the trends branch on (W_4 ReLU(W_3 windows + b_3) + b_4, valid)   [D]
+ *     node = W_6 ReLU(W_5 [z_p ; z_t] + b_5) + b_6         [D]       TemporalEncoder.fuse
+ * with the branches of `Branch` (kind BRANCH) above. */
+
+typedef struct {
+    int64_t count, steps, features, channels, trend, bins, experts, patches, patch_len;
+    const float *hist;
+    int64_t h_batch, h_row;
+    const uint8_t *valid;
+    int64_t v_batch;
+    const float *embed1_w, *embed1_b, *embed2_w, *embed2_b;  /* [C][F], [C], [C][C], [C] */
+    const float *dft;          /* [2 bins][T], NULL without the filter */
+    const float *parseval, *ac;  /* [bins] each */
+    float filter_eps;
+    const float *gate_w, *gate_b;          /* [experts][bins], [experts] */
+    const float *mean_proj, *band_proj;    /* [T][T], [experts][T][T] */
+    const int64_t *window_steps;           /* [patches][patch_len] */
+    const float *patch1_w, *patch1_b, *patch2_w, *patch2_b;  /* [D][P C], [D], [D][D], [D] */
+    const float *fuse1_w, *fuse1_b, *fuse2_w, *fuse2_b;      /* [D][2D or D], [D], [D][D], [D] */
+    const Branch *points, *trends;         /* trends NULL without the trend branch */
+} Encoder;
+
+/* The encoder's own packed weights and one thread's buffers (rows padded to 4). */
+typedef struct {
+    float *embed1, *embed2, *dft, *patch1, *patch2, *fuse1, *fuse2, *zeros;
+} EncoderPacked;
+
+typedef struct {
+    float *filled, *hidden, *e, *spectrum, *mixing, *e_out, *windows, *patch_hidden, *tokens;
+    float *z, *z_hidden;
+    uint8_t *window_valid;
+} EncoderScratch;
+
+static int64_t encoder_packs(const Encoder *E, float *at, EncoderPacked *P, Pack *packs,
+                             int64_t *n) {
+    const int64_t C = E->channels, F = E->features, T = E->steps;
+    const int64_t D = E->points->dim, PC = E->patch_len * C, Z = E->trend ? 2 * D : D;
+    const int64_t rows_dft = whole(2 * E->bins, 4);
+    const int64_t sizes[8] = {whole(F * C, LANES), whole(C * C, LANES),
+                              E->dft != NULL ? whole(rows_dft * T, LANES) : 0,
+                              E->trend ? whole(PC * D, LANES) : 0, E->trend ? whole(D * D, LANES) : 0,
+                              whole(Z * D, LANES), whole(D * D, LANES), whole(C > D ? C : D, LANES)};
+    float *dst[8];
+    int64_t used = 0;
+    for (int m = 0; m < 8; ++m) {
+        dst[m] = at != NULL ? at + used : NULL;
+        used += sizes[m];
+    }
+    if (packs == NULL) return used;
+    *P = (EncoderPacked){dst[0], dst[1], dst[2], dst[3], dst[4], dst[5], dst[6], dst[7]};
+    memset(P->zeros, 0, sizeof(float) * (size_t)sizes[7]);
+    packs[(*n)++] = (Pack){E->embed1_w, C, F, 0, P->embed1, 0};
+    packs[(*n)++] = (Pack){E->embed2_w, C, C, 0, P->embed2, 0};
+    if (E->dft != NULL) packs[(*n)++] = (Pack){E->dft, 2 * E->bins, T, rows_dft - 2 * E->bins, P->dft, 1};
+    if (E->trend) {
+        packs[(*n)++] = (Pack){E->patch1_w, D, PC, 0, P->patch1, 0};
+        packs[(*n)++] = (Pack){E->patch2_w, D, D, 0, P->patch2, 0};
+    }
+    packs[(*n)++] = (Pack){E->fuse1_w, D, Z, 0, P->fuse1, 0};
+    packs[(*n)++] = (Pack){E->fuse2_w, D, D, 0, P->fuse2, 0};
+    return used;
+}
+
+static uint8_t *encoder_scratch(const Encoder *E, EncoderScratch *X) {
+    const int64_t C = E->channels, T = E->steps, D = E->points->dim;
+    const int64_t tr = whole(T, 4), pr = whole(E->patches, 4);
+    const int64_t sizes[11] = {tr * E->features, tr * C, tr * C, whole(2 * E->bins, 4) * C,
+                               tr * T, tr * C, pr * E->patch_len * C, pr * D, pr * D, 2 * D, D};
+    int64_t total = 0;
+    for (int m = 0; m < 11; ++m) total += whole(sizes[m], LANES);
+    total += whole(E->patches, LANES);  /* the window validity bytes, as floats' room */
+    float *buf = aligned_alloc(4 * LANES, sizeof(float) * (size_t)total);
+    if (buf == NULL) return NULL;
+    memset(buf, 0, sizeof(float) * (size_t)total);
+    float **fields[11] = {&X->filled, &X->hidden, &X->e, &X->spectrum, &X->mixing, &X->e_out,
+                          &X->windows, &X->patch_hidden, &X->tokens, &X->z, &X->z_hidden};
+    int64_t at = 0;
+    for (int m = 0; m < 11; ++m) {
+        *fields[m] = buf + at;
+        at += whole(sizes[m], LANES);
+    }
+    X->window_valid = (uint8_t *)(buf + at);
+    return (uint8_t *)buf;
+}
+
+static void encode_agent(const Encoder *E, const EncoderPacked *P, const Packed *Wp,
+                         const Packed *Wt, const Scratch *Sp, const Scratch *St,
+                         const EncoderScratch *X, int64_t i, float *dst) {
+    const int64_t T = E->steps, F = E->features, C = E->channels, D = E->points->dim;
+    const int64_t tr = whole(T, 4);
+    const float *hist = E->hist + i * E->h_batch;
+    const uint8_t *ok = E->valid + i * E->v_batch;
+    /* fill_unobserved: the source step of each step */
+    int64_t first = 0;
+    while (first < T && !ok[first]) ++first;
+    if (first == T) first = 0;  /* never observed: step 0 everywhere */
+    int64_t last = -1;
+    for (int64_t t = 0; t < T; ++t) {
+        if (ok[t]) last = t;
+        const int64_t src = last > first ? last : first;
+        memcpy(X->filled + t * F, hist + src * E->h_row, sizeof(float) * (size_t)F);
+    }
+    gemm(X->filled, F, tr, F, P->embed1, C, E->embed1_b, C, X->hidden, C, RELU);
+    gemm(X->hidden, C, tr, C, P->embed2, C, E->embed2_b, C, X->e, C, PLAIN);
+    const float *e_out = X->e;
+    if (E->dft != NULL) {  /* the MoE frequency filter */
+        const int64_t bins = E->bins;
+        gemm(P->dft, T, whole(2 * bins, 4), T, X->e, C, P->zeros, C, X->spectrum, C, PLAIN);
+        const float *re = X->spectrum, *im = X->spectrum + bins * C;
+        float var[512], magnitude[64], logits[16];  /* C <= 512, bins <= 64, experts <= 16 */
+        for (int64_t c = 0; c < C; ++c) var[c] = 0.0f;
+        for (int64_t f = 0; f < bins; ++f)
+            for (int64_t c = 0; c < C; ++c)
+                var[c] += E->parseval[f] * (re[f * C + c] * re[f * C + c] + im[f * C + c] * im[f * C + c]);
+        for (int64_t f = 0; f < bins; ++f) {
+            float sum = 0.0f;
+            for (int64_t c = 0; c < C; ++c) {
+                const float power = re[f * C + c] * re[f * C + c] + im[f * C + c] * im[f * C + c];
+                sum += sqrtf(power * E->ac[f] / (var[c] + E->filter_eps) + 1e-12f);
+            }
+            magnitude[f] = sum / (float)C;
+        }
+        float top = -INFINITY, total = 0.0f;
+        for (int64_t n = 0; n < E->experts; ++n) {
+            float z = E->gate_b[n];
+            for (int64_t f = 0; f < bins; ++f) z += E->gate_w[n * bins + f] * magnitude[f];
+            logits[n] = z;
+            top = z > top ? z : top;
+        }
+        for (int64_t n = 0; n < E->experts; ++n) total += logits[n] = expf(logits[n] - top);
+        for (int64_t k = 0; k < T * T; ++k) {
+            float m = E->mean_proj[k];
+            for (int64_t n = 0; n < E->experts; ++n)
+                m += logits[n] / total * E->band_proj[n * T * T + k];
+            X->mixing[k] = m;
+        }
+        gemm(X->mixing, T, tr, T, X->e, C, P->zeros, C, X->e_out, C, PLAIN);
+        e_out = X->e_out;
+    }
+    agent(E->points, Wp, Sp, i, e_out, C, ok, 1, X->z);
+    int64_t z_width = D;
+    if (E->trend) {  /* windows of steps, their MLP, the trends branch */
+        const int64_t P_len = E->patch_len, PC = P_len * C, pr = whole(E->patches, 4);
+        for (int64_t p = 0; p < E->patches; ++p) {
+            uint8_t any = 0;
+            for (int64_t j = 0; j < P_len; ++j) {
+                const int64_t t = E->window_steps[p * P_len + j];
+                memcpy(X->windows + p * PC + j * C, e_out + t * C, sizeof(float) * (size_t)C);
+                any |= ok[t];
+            }
+            X->window_valid[p] = any;
+        }
+        gemm(X->windows, PC, pr, PC, P->patch1, D, E->patch1_b, D, X->patch_hidden, D, RELU);
+        gemm(X->patch_hidden, D, pr, D, P->patch2, D, E->patch2_b, D, X->tokens, D, PLAIN);
+        agent(E->trends, Wt, St, i, X->tokens, D, X->window_valid, 1, X->z + D);
+        z_width = 2 * D;
+    }
+    gemm(X->z, z_width, 1, z_width, P->fuse1, D, E->fuse1_b, D, X->z_hidden, D, RELU);
+    gemm(X->z_hidden, D, 1, D, P->fuse2, D, E->fuse2_b, D, dst, D, PLAIN);
+}
+
+/* Every agent's temporal node [count][D] into `out`; nonzero if a buffer could not be had. */
+int mfp_encode_agents(const Encoder *E, float *out, int threads) {
+    const Branch *Bp = E->points, *Bt = E->trends;
+    const int64_t layers = Bp->layers + (Bt != NULL ? Bt->layers : 0);
+    const int64_t size_p = branch_packs(Bp, NULL, NULL, NULL, NULL);
+    const int64_t size_t_ = Bt != NULL ? branch_packs(Bt, NULL, NULL, NULL, NULL) : 0;
+    const int64_t size_e = encoder_packs(E, NULL, NULL, NULL, NULL);
+    float *packed = workspace(size_p + size_t_ + size_e);
+    Packed *W = malloc(sizeof(Packed) * (size_t)layers);
+    Pack *packs = malloc(sizeof(Pack) * (size_t)(4 * layers + 8));
+    if (packed == NULL || W == NULL || packs == NULL) {
+        free(W);
+        free(packs);
+        return 1;
+    }
+    int64_t n_packs = 0;
+    EncoderPacked P;
+    branch_packs(Bp, packed, W, packs, &n_packs);
+    if (Bt != NULL) branch_packs(Bt, packed + size_p, W + Bp->layers, packs, &n_packs);
+    encoder_packs(E, packed + size_p + size_t_, &P, packs, &n_packs);
+    int failed = 0;
+#pragma omp parallel num_threads(threads) reduction(| : failed)
+    {
+        run_packs(packs, n_packs);
+        Scratch Sp, St;
+        EncoderScratch X;
+        float *bp = scratch(Bp, &Sp);
+        float *bt = Bt != NULL ? scratch(Bt, &St) : NULL;
+        uint8_t *bx = encoder_scratch(E, &X);
+        const int ready = bp != NULL && bx != NULL && (Bt == NULL || bt != NULL);
+#pragma omp for schedule(static)
+        for (int64_t i = 0; i < E->count; ++i) {
+            if (!ready) {
+                failed = 1;
+                continue;
+            }
+            encode_agent(E, &P, W, W + Bp->layers, &Sp, &St, &X, i, out + i * Bp->dim);
+        }
+        free(bp);
+        free(bt);
+        free(bx);
+    }
+    free(W);
+    free(packs);
     return failed;
 }

@@ -137,9 +137,10 @@ def _load() -> ctypes.CDLL | None:
         lib.mfp_gelu_dropout.argtypes = [ptr, ptr, i64, f32, u64, cint]
         lib.mfp_gelu_dropout_backward.argtypes = [ptr, ptr, ptr, i64, f32, u64, cint]
         lib.mfp_temporal_branch_forward.argtypes = [ctypes.POINTER(_Branch), ptr, cint]
+        lib.mfp_encode_agents.argtypes = [ctypes.POINTER(_Encoder), ptr, cint]
         for fn in (lib.mfp_selective_attention_forward, lib.mfp_selective_attention_backward,
                    lib.mfp_dropout, lib.mfp_gelu_dropout, lib.mfp_gelu_dropout_backward,
-                   lib.mfp_temporal_branch_forward):
+                   lib.mfp_temporal_branch_forward, lib.mfp_encode_agents):
             fn.restype = cint
         _library = lib
     except (OSError, RuntimeError, subprocess.SubprocessError) as err:
@@ -435,39 +436,49 @@ def _block_pointers(stack) -> list[int]:
     return addresses
 
 
-def _run_stack(stack, tokens: Tensor, valid: Tensor, kind: str,
-               context: Tensor | None = None) -> Tensor:
-    """One kernel call for the attention stack of `stack` (see branch_kernel.c)."""
+def _stack_problem(stack, tokens: Tensor, valid: Tensor, kind: str,
+                   context: Tensor | None = None) -> tuple[_Branch, object]:
+    """The kernel's `Branch` for `stack` on these inputs, and the block array it points to
+    (keep it alive through the call). `tokens` and `context` need unit stride along D;
+    `valid` is bool."""
     first = stack.blocks[0]
     attn = first.attn
     gated = attn.mode == "selective"
     hidden, dim = (attn.gate_hidden if gated else 0), attn.dim
     addresses = _block_pointers(stack)
-    layers = len(stack.blocks)
     blocks = (ctypes.c_void_p * len(addresses))(*addresses)  # layout of `Block[layers]`
-    if tokens.stride(2) != 1:
-        tokens = tokens.contiguous()
-    if context is not None and context.stride(2) != 1:
-        context = context.contiguous()
-    valid = valid.to(torch.bool)
-    n, length = tokens.shape[0], tokens.shape[1]
     branch = kind == "branch"
     norm = stack.norm
     problem = _Branch(
-        n, length, dim, attn.heads, attn.head_dim, hidden, first.ffn[0].out_features,
-        layers, 2 * hidden + 3 * dim, 0, hidden, hidden + dim, hidden + 2 * dim,
-        hidden + 3 * dim, BRANCH_MODES[attn.mode], _KINDS[kind], attn.scale, first.norm_q.eps,
-        first.norm_ff.eps, norm.eps, tokens.data_ptr(), tokens.stride(0), tokens.stride(1),
+        tokens.shape[0], tokens.shape[1], dim, attn.heads, attn.head_dim, hidden,
+        first.ffn[0].out_features, len(stack.blocks), 2 * hidden + 3 * dim, 0, hidden,
+        hidden + dim, hidden + 2 * dim, hidden + 3 * dim, BRANCH_MODES[attn.mode],
+        _KINDS[kind], attn.scale, first.norm_q.eps, first.norm_ff.eps, norm.eps,
+        tokens.data_ptr(), tokens.stride(0), tokens.stride(1),
         valid.data_ptr(), valid.stride(0), valid.stride(1),
         stack.pos.data_ptr() if branch else 0, stack.summary.data_ptr() if branch else 0,
         norm.weight.data_ptr(), norm.bias.data_ptr(),
         ctypes.cast(blocks, ctypes.POINTER(_BranchBlock)), _pointer(context),
         *((context.stride(0), context.stride(1), context.shape[1]) if context is not None
           else (0, 0, 0)))
-    out = tokens.new_empty((n, dim) if branch else (n, length, dim))
+    return problem, blocks
+
+
+def _run_stack(stack, tokens: Tensor, valid: Tensor, kind: str,
+               context: Tensor | None = None) -> Tensor:
+    """One kernel call for the attention stack of `stack` (see branch_kernel.c)."""
+    if tokens.stride(2) != 1:
+        tokens = tokens.contiguous()
+    if context is not None and context.stride(2) != 1:
+        context = context.contiguous()
+    valid = valid.to(torch.bool)
+    problem, blocks = _stack_problem(stack, tokens, valid, kind, context)
+    n, length, dim = tokens.shape[0], tokens.shape[1], problem.dim
+    out = tokens.new_empty((n, dim) if kind == "branch" else (n, length, dim))
     if _library.mfp_temporal_branch_forward(ctypes.byref(problem), out.data_ptr(),
                                             torch.get_num_threads()):
         raise MemoryError("the attention-stack kernel could not allocate its buffers")
+    del blocks
     return out
 
 
@@ -491,3 +502,107 @@ def mode_stack(decoder, queries: Tensor, nodes: Tensor, agent_mask: Tensor) -> T
     (every scene with at least one real agent) -> E_a [B, K, D]. Call only where
     `stack_eligible`."""
     return _run_stack(decoder, queries, agent_mask, "cross", context=nodes)
+
+
+# --- the per-agent encoder in one call (branch_kernel.c, mfp_encode_agents) -------------------
+
+
+class _Encoder(ctypes.Structure):
+    """The kernel's `Encoder` (branch_kernel.c), field for field."""
+
+    _fields_ = [(name, ctypes.c_int64) for name in (
+        "count", "steps", "features", "channels", "trend", "bins", "experts", "patches",
+        "patch_len")] + [("hist", ctypes.c_void_p), ("h_batch", ctypes.c_int64),
+                         ("h_row", ctypes.c_int64), ("valid", ctypes.c_void_p),
+                         ("v_batch", ctypes.c_int64)] + [
+        (name, ctypes.c_void_p) for name in ("embed1_w", "embed1_b", "embed2_w", "embed2_b",
+                                             "dft", "parseval", "ac")] + [
+        ("filter_eps", ctypes.c_float)] + [
+        (name, ctypes.c_void_p) for name in (
+            "gate_w", "gate_b", "mean_proj", "band_proj", "window_steps", "patch1_w",
+            "patch1_b", "patch2_w", "patch2_b", "fuse1_w", "fuse1_b", "fuse2_w", "fuse2_b")] + [
+        ("points", ctypes.POINTER(_Branch)), ("trends", ctypes.POINTER(_Branch))]
+
+
+def _plain_mlp(mlp) -> bool:
+    first, _, second = mlp
+    return all(type(m) is torch.nn.Linear and m.weight.dtype == torch.float32
+               and m.weight.is_contiguous() and m.bias is not None for m in (first, second))
+
+
+def encoder_eligible(net, feats: Tensor) -> bool:
+    """Whether `encode_agents` can run `net.encode_agents` (an MFPNet) on `feats`: both
+    temporal branches in the stack kernel's shapes (`stack_eligible`), the embedding, trend
+    and fusion MLPs plain fp32 Linears, channels a whole number of 16-lane vectors, and the
+    MoE filter (or none) within the kernel's fixed buffers (checked once per network)."""
+    temporal = net.temporal
+    if not stack_eligible(temporal.points, feats) or (
+            temporal.trends is not None and not stack_eligible(temporal.trends, feats)):
+        return False
+    fits = net.__dict__.get("_native_encoder_fits")
+    if fits is None:
+        from mfp.model.frequency import MoEFrequencyFilter
+
+        filt = net.filter
+        channels = net.embed.mlp[2].out_features
+        fits = (_plain_mlp(net.embed.mlp) and _plain_mlp(temporal.fuse)
+                and (temporal.patcher is None or _plain_mlp(temporal.patcher.mlp))
+                and channels % 16 == 0 and channels <= 512
+                and channels == temporal.points.pos.shape[1]
+                and (isinstance(filt, torch.nn.Identity) or (
+                    isinstance(filt, MoEFrequencyFilter) and filt.bins <= 64
+                    and filt.num_experts <= 16 and type(filt.gate) is torch.nn.Linear)))
+        net.__dict__["_native_encoder_fits"] = fits
+    return fits
+
+
+def encode_agents(net, feats: Tensor, steps_valid: Tensor) -> Tensor:
+    """`net.encode_agents(feats, steps_valid)` of an MFPNet in one kernel call: feats
+    [N, T_h, F] fp32, steps_valid [N, T_h] bool -> temporal nodes [N, D]. Call only where
+    `encoder_eligible`."""
+    from mfp.model.frequency import MoEFrequencyFilter
+
+    if feats.stride(2) != 1:
+        feats = feats.contiguous()
+    valid = steps_valid.to(torch.bool)
+    if not valid.is_contiguous():
+        valid = valid.contiguous()
+    temporal, filt = net.temporal, net.filter
+    n, steps, features = feats.shape
+    dim = temporal.points.pos.shape[1]
+    dummy_tokens = feats.new_empty(0, 1, dim)  # the branches read their tokens from the encoder
+    points, keep_p = _stack_problem(temporal.points, dummy_tokens, valid[:0], "branch")
+    trends, keep_t = (None, None)
+    patcher = temporal.patcher
+    if temporal.trends is not None:
+        trends, keep_t = _stack_problem(temporal.trends, dummy_tokens, valid[:0], "branch")
+        trends.length = patcher.num_patches
+    points.length = steps
+    moe = isinstance(filt, MoEFrequencyFilter)
+    windows = patcher.window_steps(feats.device) if patcher is not None else None
+    embed1, _, embed2 = net.embed.mlp
+    fuse1, _, fuse2 = temporal.fuse
+    patch1, patch2 = (patcher.mlp[0], patcher.mlp[2]) if patcher is not None else (None, None)
+
+    def wb(layer) -> tuple[int, int]:
+        return (0, 0) if layer is None else (layer.weight.data_ptr(), layer.bias.data_ptr())
+
+    problem = _Encoder(
+        n, steps, features, dim, int(trends is not None), filt.bins if moe else 0,
+        filt.num_experts if moe else 0, patcher.num_patches if patcher is not None else 0,
+        patcher.patch_len if patcher is not None else 0,
+        feats.data_ptr(), feats.stride(0), feats.stride(1), valid.data_ptr(), valid.stride(0),
+        *wb(embed1), *wb(embed2),
+        filt.dft.data_ptr() if moe else 0, filt.parseval.data_ptr() if moe else 0,
+        filt.ac.data_ptr() if moe else 0, filt.eps if moe else 0.0,
+        *(wb(filt.gate) if moe else (0, 0)),
+        filt.mean_projection.data_ptr() if moe else 0,
+        filt.band_projections.data_ptr() if moe else 0,
+        _pointer(windows), *wb(patch1), *wb(patch2), *wb(fuse1), *wb(fuse2),
+        ctypes.pointer(points), ctypes.pointer(trends) if trends is not None else None)
+    out = feats.new_empty(n, dim)
+    if _library.mfp_encode_agents(ctypes.byref(problem), out.data_ptr(),
+                                  torch.get_num_threads()):
+        raise MemoryError("the agent-encoder kernel could not allocate its buffers")
+    del keep_p, keep_t
+    return out

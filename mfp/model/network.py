@@ -169,7 +169,10 @@ class MFPNet(nn.Module):
 
     def encode_agents(self, feats: Tensor, steps_valid: Tensor) -> Tensor:
         """Every agent's history on its own: feats [B*A, T_h, F], steps_valid [B*A, T_h] ->
-        temporal nodes [B*A, D] (embedding, frequency filter, temporal encoder)."""
+        temporal nodes [B*A, D] (embedding, frequency filter, temporal encoder); in eager CPU
+        inference one kernel call (`mfp.model.native.encode_agents`, the same function)."""
+        if native.encoder_eligible(self, feats):
+            return native.encode_agents(self, feats, steps_valid)
         return self.temporal(self.filter(self.embed(feats, steps_valid)), steps_valid)
 
     def _encode_agents_chunked(self, feats: Tensor, steps_valid: Tensor) -> Tensor:
@@ -205,9 +208,13 @@ class MFPNet(nn.Module):
         nodes.select(1, 0).add_(self.target_embed)  # the target flag (agent 0 only)
         # one padding mask for both spatial stacks (same keys, same heads); every query row has
         # a key, the target (agent 0 of every scene is real), so no row needs zeroing; the
-        # per-head copy only where the composed score map will read it
-        mask = build_attention_mask(agent_mask, nonempty=True,
-                                    heads=None if native.eligible(nodes) else self.heads)
+        # per-head copy only where the composed score map will read it; none where both
+        # stacks run as kernel calls (which mask the padding themselves)
+        mask = None
+        if not (native.stack_eligible(self.social, nodes)
+                and native.stack_eligible(self.modes, nodes)):
+            mask = build_attention_mask(agent_mask, nonempty=True,
+                                        heads=None if native.eligible(nodes) else self.heads)
         nodes = self.social(nodes, agent_mask, mask)
         out = self.head(self.modes(nodes, agent_mask, anchor=nodes[:, 0], mask=mask))
         if self.shared_offset is not None:  # one offset for every mode, from the target's node

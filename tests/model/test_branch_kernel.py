@@ -142,11 +142,12 @@ def test_the_thread_count_does_not_change_the_result() -> None:
     assert torch.equal(outs[0], outs[1]) and torch.equal(outs[0], outs[2])
 
 
-def test_the_network_uses_it_for_every_attention_stack(monkeypatch, scene) -> None:
-    """One call per temporal branch, one for the social stack and one for the mode queries in
-    an eager inference forward, and the network's outputs equal the composed ones."""
+def test_the_network_runs_three_kernel_calls(monkeypatch, scene) -> None:
+    """An eager inference forward makes one call for the per-agent encoder (embedding, filter,
+    both temporal branches, fusion), one for the social stack and one for the mode queries,
+    and the network's outputs equal the composed ones."""
     calls = []
-    for name in ("temporal_branch", "social_stack", "mode_stack"):
+    for name in ("encode_agents", "temporal_branch", "social_stack", "mode_stack"):
         real = getattr(native, name)
         monkeypatch.setattr(native, name,
                             lambda *a, real=real, **k: calls.append(a[0]) or real(*a, **k))
@@ -159,7 +160,7 @@ def test_the_network_uses_it_for_every_attention_stack(monkeypatch, scene) -> No
             composed = net(batch)
         finally:
             native.set_native(previous)
-    assert calls == [net.temporal.points, net.temporal.trends, net.social, net.modes]
+    assert calls == [net, net.social, net.modes]
     for key in composed:
         torch.testing.assert_close(fused[key], composed[key], atol=1e-4, rtol=1e-5)
 
@@ -223,3 +224,32 @@ def test_the_mode_query_stack_equals_the_composed_blocks(mode, modes, agents) ->
         finally:
             native.set_native(previous)
     torch.testing.assert_close(fused, composed, atol=2e-5, rtol=1e-5)
+
+
+@pytest.mark.parametrize(("t_h", "patch", "stride", "experts"),
+                         [(20, 4, 2, 3), (5, 2, 1, 3), (8, 2, 1, 2), (30, 6, 3, 4)])
+@pytest.mark.parametrize(("filt", "trend"), [("moe", True), ("none", True), ("moe", False)])
+def test_the_encoder_equals_the_composed_modules(t_h, patch, stride, experts, filt,
+                                                 trend) -> None:
+    """MFPNet.encode_agents in one call (fill, embedding, MoE filter, both branches, fusion)
+    for the presets' history lengths, with and without the filter and the trend branch, for
+    agents observed fully, from a later step, with gaps, at one step and never."""
+    torch.manual_seed(t_h + experts)
+    net = MFPNet(t_h=t_h, t_f=12, patch_len=patch, patch_stride=stride, experts=experts,
+                 filter=filt, trend=trend).eval()
+    with torch.no_grad():
+        if filt == "moe":
+            net.filter.gate.weight.normal_(std=2.0)  # gates away from uniform
+        for p in net.temporal.parameters():
+            p.add_(torch.randn_like(p) * 0.05)
+    feats = torch.randn(9, t_h, 4) * 3
+    valid = observed(9, t_h)
+    with torch.inference_mode():
+        assert native.encoder_eligible(net, feats)
+        fused = net.encode_agents(feats, valid)
+        previous = native.set_native(False)
+        try:
+            composed = net.encode_agents(feats, valid)
+        finally:
+            native.set_native(previous)
+    torch.testing.assert_close(fused, composed, atol=3e-5, rtol=1e-5)

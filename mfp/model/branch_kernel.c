@@ -1,10 +1,17 @@
-/* One temporal branch of TSAM (mfp/model/temporal.py, TemporalBranch.forward) in one call, for
- * eager CPU inference: position embeddings, the appended summary token, the stack of pre-norm
- * attention blocks (the last one for the summary query only) and the closing LayerNorm, agent
- * by agent with everything an agent touches in cache.
+/* MFPNet's attention stacks and per-agent encoder, one call each, for eager CPU inference
+ * (mfp/model/native.py builds and calls them; the modules they replace define the function):
+ *   - a temporal branch of TSAM (temporal.py, TemporalBranch.forward): position embeddings, the
+ *     appended summary token, the stack of pre-norm attention blocks (the last one for the
+ *     summary query only) and the closing LayerNorm, agent by agent;
+ *   - the social stack (spatial.py, SocialEncoder) and the mode-query stack (ModeQueryDecoder,
+ *     cross-attention to the agent nodes), scene by scene (`kind`, below);
+ *   - MFPNet.encode_agents (network.py): fill, embedding, MoE filter, both branches, the trend
+ *     windows and the fusion MLP, agent by agent (`mfp_encode_agents`, at the end).
+ * Everything one agent or scene touches stays in cache between the steps; a batch-1 forward is
+ * three calls of this file where it was ~170 tensor operators.
  *
- * What makes one pass per agent exact: the branch's output is the summary token's state, and
- * every block masks the same keys (the unobserved steps). A masked step is never read as a
+ * What makes one pass per agent exact for a branch: its output is the summary token's state,
+ * and every block masks the same keys (the unobserved steps). A masked step is never read as a
  * key, so its state never reaches a valid token; the states that matter are those of the valid
  * steps and of the summary token. The kernel therefore keeps only those, in time order (the
  * summary last), each with its own position embedding, and runs plain causal attention over
@@ -23,14 +30,15 @@
  * feed-forward for the summary token alone (keys and values from every kept token). The
  * output is LN(x_summary).
  *
- * The GEMMs compute 4 rows x 48 columns per register tile from weights laid out [in][out]:
- * each call first transposes the blocks' weights (PyTorch's [out][in]) into one buffer, split
- * over the threads (about 0.4 MB per branch of two blocks). Packing per call rather than
- * caching the packed copy means nothing can go stale: weight averaging swaps parameters
- * through `.data`, which no version counter sees. Rows are padded to a multiple of 4 in the
- * scratch, so a tile never needs a remainder path. Widths (D, the feed-forward width, the head
- * width and the gate's hidden width) must be multiples of 16 lanes; native.py checks this and
- * otherwise the composed operators run.
+ * The GEMMs compute 4 rows x 64 columns per register tile (the weights' vectors held in
+ * registers across the rows) from weights laid out [in][out]: each call first transposes the
+ * weights (PyTorch's [out][in]) in 16 x 16 register blocks into a buffer of the calling thread,
+ * split over the threads (about 0.4 MB per branch of two blocks, a few microseconds). Packing
+ * per call rather than caching the packed copy means nothing can go stale: weight averaging
+ * swaps parameters through `.data`, which no version counter sees. Rows are padded to a
+ * multiple of 4 in the scratch, so a tile never needs a remainder path. Widths (D, the
+ * feed-forward width, the head width and the gate's hidden width) must be multiples of 16
+ * lanes; native.py checks this and otherwise the composed operators run.
  */
 #include <math.h>
 #include <stdint.h>
@@ -125,25 +133,30 @@ enum { PLAIN = 0, GELU = 1, ADD = 2, RELU = 4 };
 static inline __attribute__((always_inline)) void tile(
         const int R, const int C, const float *x, int64_t ldx, const float *w, int64_t ldw,
         const float *b, float *y, int64_t ldy, int64_t depth, int flags) {
-    vf acc[4][3];
+    vf acc[4][4];
 #pragma GCC unroll 4
     for (int r = 0; r < R; ++r)
-#pragma GCC unroll 3
+#pragma GCC unroll 4
         for (int c = 0; c < C; ++c) acc[r][c] = *(const vf_load *)(b + c * LANES);
     for (int64_t k = 0; k < depth; ++k) {
-        vf wk[3];
-#pragma GCC unroll 3
-        for (int c = 0; c < C; ++c) wk[c] = *(const vf_load *)(w + k * ldw + c * LANES);
+        vf wk[4];
+#pragma GCC unroll 4
+        for (int c = 0; c < C; ++c) {
+            wk[c] = *(const vf_load *)(w + k * ldw + c * LANES);
+            /* keep the weights in a register: folded into each row's FMA as a memory operand,
+             * they would be loaded once per row (16 loads per 12 FMAs, load-bound) */
+            __asm__("" : "+v"(wk[c]));
+        }
 #pragma GCC unroll 4
         for (int r = 0; r < R; ++r) {
             const vf s = splat(x[r * ldx + k]);
-#pragma GCC unroll 3
+#pragma GCC unroll 4
             for (int c = 0; c < C; ++c) acc[r][c] += s * wk[c];
         }
     }
 #pragma GCC unroll 4
     for (int r = 0; r < R; ++r)
-#pragma GCC unroll 3
+#pragma GCC unroll 4
         for (int c = 0; c < C; ++c) {
             vf v = acc[r][c];
             if (flags & GELU) v = vgelu(v);
@@ -168,6 +181,8 @@ static void gemm(const float *x, int64_t ldx, int64_t rows, int64_t depth, const
                 tile(1, 1, xr, ldx, w + c, ldw, b + c, yr + c, ldy, depth, flags);
             return;
         }
+        for (; c + 4 * LANES <= cols; c += 4 * LANES)
+            tile(4, 4, xr, ldx, w + c, ldw, b + c, yr + c, ldy, depth, flags);
         for (; c + 3 * LANES <= cols; c += 3 * LANES)
             tile(4, 3, xr, ldx, w + c, ldw, b + c, yr + c, ldy, depth, flags);
         for (; c + 2 * LANES <= cols; c += 2 * LANES)

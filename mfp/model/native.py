@@ -1,6 +1,16 @@
-"""mfp's fused CPU kernels, compiled on first use and called through ctypes: selective
-attention's score map (`selective_kernel.c`, this module's `score_map`) and the hashed-mask
-dropout (`dropout_kernel.c`, called by `mfp.model.dropout`), one library.
+"""mfp's fused CPU kernels, compiled on first use and called through ctypes, one library:
+- eager CPU inference of the whole network in three calls (`branch_kernel.c`):
+  `encode_agents` (MFPNet.encode_agents: fill, embedding, MoE filter, both temporal branches,
+  trend windows, fusion), `social_stack` (SocialEncoder) and `mode_stack` (ModeQueryDecoder);
+  `temporal_branch` runs one TemporalBranch alone. Each is the same function as the modules'
+  composed operators (tests/model/test_branch_kernel.py compares them for every attention mode
+  and mask) and runs where `stack_eligible` / `encoder_eligible` hold: eager CPU fp32, no
+  autograd, eval mode, widths in whole 16-lane vectors; everywhere else the modules' own ops
+  run. The weights are read from the modules on every call, so weight averaging, checkpoint
+  loads and replaced parameters are always seen;
+- selective attention's score map (`selective_kernel.c`, this module's `score_map`), which the
+  composed path calls in training too, and the hashed-mask dropout (`dropout_kernel.c`, called
+  by `mfp.model.dropout`).
 
 `score_map(...)` equals, to float rounding, the composed path of `SelectiveAttention` from the
 scaled, masked scores to the heads' merged values (softmax, ReLU^2, the pair gate, the mix and

@@ -59,6 +59,10 @@ Open choices resolved (beyond those in each part's docstring):
   neighbours without breaking their permutation symmetry.
 - Every agent of the padded batch runs through the temporal encoder (no data-dependent gather,
   hence no host-device sync); padded agents are masked as keys in every later attention.
+- Speed (not modelling): in eager CPU fp32 inference the forward is three calls of mfp's C
+  kernels (`mfp.model.native`: the per-agent encoder, the social stack, the mode queries; the
+  same function as the modules, tested against them) plus the head and the anchor; training,
+  compiled, exported and traced graphs run the modules' own operators.
 - Defaults: width 64 (C = D = D_p), 4 heads, 2 temporal layers per branch, 2 social and 2
   mode-query layers (the "2 spatial layers"), 3 experts, patch 4 / stride 2 (10 Hz presets;
   use 2 / 1 at 2 Hz), FFN expansion 4, gate hidden width 16, dropout 0.1.

@@ -20,7 +20,10 @@ Open choices resolved:
 - A final LayerNorm closes both stacks.
 
 Both stacks mask the same keys (agent padding), so `MFPNet` builds that mask once per batch and
-hands it to both (its rows broadcast over any number of queries).
+hands it to both (its rows broadcast over any number of queries). In eager CPU inference each
+stack is one call of a C kernel instead, scene by scene (`mfp.model.native.social_stack`,
+`mode_stack`: the same function, tests/model/test_branch_kernel.py), which masks the padding
+itself.
 """
 
 from __future__ import annotations

@@ -25,8 +25,11 @@ that one query (keys and values from every token; `AttentionBlock(last_only=True
 exactly the last row of the full block at 1 / L of its query-side cost (attention rows, gate,
 output projection, FFN). One causal mask per branch serves every block (the last one reads its
 last row). `encode` keeps the full stack for analysis; tests check `forward == encode[:, -1]`.
-The token-wide GEMMs (every block's projections and FFN over B' x 21 point and B' x 11 trend
-tokens, the last block's keys and values) run as fused oneDNN calls at inference
+In eager CPU inference a branch is one call of a C kernel (`mfp.model.native.temporal_branch`,
+and MFPNet runs both branches inside its per-agent encoder call): it keeps only the observed
+steps and the summary token of each agent, the same function (the masked steps never reach the
+summary), with the agent's tokens in cache through every block. Elsewhere (training, compile,
+export) the composed ops below run, their token-wide GEMMs as fused oneDNN calls at inference
 (`mfp.model.fused`). The two branches run one after the other: their weights differ, so one
 grouped computation of both (branch as a batch axis, trends padded to the points' length) would
 need batched matmuls (MKL's, ~1.9x the time of the two oneDNN calls per GEMM at batch 1 on the

@@ -1,5 +1,5 @@
 """The accuracy options, each one override, end to end through the real configs on tiny data:
-extra targets, mirror, label smoothing and EMA together; the 10 Hz filter keeps its experts."""
+extra targets, mirror, label smoothing, relaxed winner-takes-all and EMA together; the 10 Hz filter keeps its experts."""
 
 import json
 
@@ -9,7 +9,8 @@ import torch
 from mfp.run import run
 
 OPTIONS = ["+data/extra_targets=all", "data.extra_targets.max_per_scene=2", "data.augment_mirror=0.5",
-           "model.loss.label_smoothing=0.1", "+callbacks/ema=default", "callbacks.ema.decay=0.9",
+           "model.loss.label_smoothing=0.1", "model.loss.wta_relax=0.05",
+           "+callbacks/ema=default", "callbacks.ema.decay=0.9",
            "callbacks.plot_val_scenes=null", "callbacks.early_stopping=null"]
 
 
@@ -20,6 +21,7 @@ def metrics(path):
 def test_every_option_trains_and_evaluation_uses_the_averaged_weights(compose_cfg, tmp_path):
     cfg = compose_cfg(OPTIONS)  # one epoch of 6 steps: the average already differs
     assert cfg.data.extra_targets.max_per_scene == 2 and cfg.model.loss.label_smoothing == 0.1
+    assert cfg.model.loss.wta_relax == 0.05
     run(cfg)
     m = metrics(tmp_path / "run")
     assert m["status"] == "ok" and torch.isfinite(torch.tensor(m["val"]["val/minFDE_6"]))

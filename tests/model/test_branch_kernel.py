@@ -24,13 +24,9 @@ def branch(mode: str, length: int, layers: int, dim: int = 64, heads: int = 4,
     torch.manual_seed(seed)
     br = TemporalBranch(dim, length, heads, layers, mode, gate_hidden=gate_hidden,
                         dropout=0.1).eval()
+    off_symmetric_start(br.blocks, mode)
     with torch.no_grad():
         for block in br.blocks:
-            if mode == "selective":
-                block.attn.gate_out.weight.normal_(std=0.7)
-                block.attn.gate_out.bias.normal_(std=0.5)
-            if mode == "weighted":
-                block.attn.mix_logits.copy_(torch.tensor([0.4, -0.3]))
             for norm in (block.norm_q, block.norm_ff):
                 norm.weight.normal_(1.0, 0.2)
                 norm.bias.normal_(std=0.2)
@@ -48,16 +44,41 @@ def observed(n: int, length: int) -> torch.Tensor:
     return valid
 
 
-def kernel_and_composed(br: TemporalBranch, tokens: torch.Tensor, valid: torch.Tensor):
+def both_paths(fn):
+    """fn() in inference mode with the kernels and with the composed operators."""
     with torch.inference_mode():
-        assert native.stack_eligible(br, tokens)
-        fused = br(tokens, valid)
+        fused = fn()
         previous = native.set_native(False)
         try:
-            composed = br(tokens, valid)
+            composed = fn()
         finally:
             native.set_native(previous)
     return fused, composed
+
+
+def kernel_and_composed(br: TemporalBranch, tokens: torch.Tensor, valid: torch.Tensor):
+    with torch.inference_mode():
+        assert native.stack_eligible(br, tokens)
+    return both_paths(lambda: br(tokens, valid))
+
+
+def off_symmetric_start(blocks, mode: str) -> None:
+    """Move the gates and mixes of `blocks` off their symmetric initialisation."""
+    with torch.no_grad():
+        for block in blocks:
+            if mode == "selective":
+                block.attn.gate_out.weight.normal_(std=0.7)
+                block.attn.gate_out.bias.normal_(std=0.5)
+            if mode == "weighted":
+                block.attn.mix_logits.copy_(torch.tensor([0.4, -0.3]))
+
+
+def scene_masks(agents: int) -> torch.Tensor:
+    """[3, agents]: a full scene, one with padding, the target alone."""
+    agent_mask = torch.ones(3, agents, dtype=torch.bool)
+    agent_mask[1, agents // 2 + 1:] = False
+    agent_mask[2, 1:] = False
+    return agent_mask
 
 
 @pytest.mark.parametrize("mode", MODES)
@@ -153,13 +174,7 @@ def test_the_network_runs_three_kernel_calls(monkeypatch, scene) -> None:
                             lambda *a, real=real, **k: calls.append(a[0]) or real(*a, **k))
     net = MFPNet(t_h=20, t_f=30).eval()
     batch = collate_scenes([scene(9, 20, 30, seed=1, missing=4), scene(4, 20, 30, seed=2)])
-    with torch.inference_mode():
-        fused = net(batch)
-        previous = native.set_native(False)
-        try:
-            composed = net(batch)
-        finally:
-            native.set_native(previous)
+    fused, composed = both_paths(lambda: net(batch))
     assert calls == [net, net.social, net.modes]
     for key in composed:
         torch.testing.assert_close(fused[key], composed[key], atol=1e-4, rtol=1e-5)
@@ -173,25 +188,11 @@ def test_the_social_stack_equals_the_composed_blocks(mode, agents) -> None:
     vectors."""
     torch.manual_seed(agents)
     encoder = SocialEncoder(64, 4, 2, mode, dropout=0.1).eval()
-    with torch.no_grad():
-        for block in encoder.blocks:
-            if mode == "selective":
-                block.attn.gate_out.weight.normal_(std=0.7)
-                block.attn.gate_out.bias.normal_(std=0.5)
-            if mode == "weighted":
-                block.attn.mix_logits.copy_(torch.tensor([0.4, -0.3]))
-    nodes = torch.randn(3, agents, 64)
-    agent_mask = torch.ones(3, agents, dtype=torch.bool)
-    agent_mask[1, agents // 2 + 1:] = False  # padding
-    agent_mask[2, 1:] = False  # the target alone
+    off_symmetric_start(encoder.blocks, mode)
+    nodes, agent_mask = torch.randn(3, agents, 64), scene_masks(agents)
     with torch.inference_mode():
         assert native.stack_eligible(encoder, nodes)
-        fused = encoder(nodes, agent_mask)
-        previous = native.set_native(False)
-        try:
-            composed = encoder(nodes, agent_mask)
-        finally:
-            native.set_native(previous)
+    fused, composed = both_paths(lambda: encoder(nodes, agent_mask))
     torch.testing.assert_close(fused, composed, atol=2e-5, rtol=1e-5)
 
 
@@ -202,27 +203,15 @@ def test_the_mode_query_stack_equals_the_composed_blocks(mode, modes, agents) ->
     (padding masked) through each block's own context LayerNorm."""
     torch.manual_seed(modes + agents)
     decoder = ModeQueryDecoder(64, modes, 4, 2, mode, dropout=0.1).eval()
+    off_symmetric_start(decoder.blocks, mode)
     with torch.no_grad():
         for block in decoder.blocks:
-            if mode == "selective":
-                block.attn.gate_out.weight.normal_(std=0.7)
-                block.attn.gate_out.bias.normal_(std=0.5)
-            if mode == "weighted":
-                block.attn.mix_logits.copy_(torch.tensor([0.4, -0.3]))
             block.norm_kv.weight.normal_(1.0, 0.2)
             block.norm_kv.bias.normal_(std=0.2)
-    nodes = torch.randn(3, agents, 64)
-    agent_mask = torch.ones(3, agents, dtype=torch.bool)
-    agent_mask[1, agents // 2 + 1:] = False
-    agent_mask[2, 1:] = False
+    nodes, agent_mask = torch.randn(3, agents, 64), scene_masks(agents)
     with torch.inference_mode():
         assert native.stack_eligible(decoder, nodes)
-        fused = decoder(nodes, agent_mask, anchor=nodes[:, 0])
-        previous = native.set_native(False)
-        try:
-            composed = decoder(nodes, agent_mask, anchor=nodes[:, 0])
-        finally:
-            native.set_native(previous)
+    fused, composed = both_paths(lambda: decoder(nodes, agent_mask, anchor=nodes[:, 0]))
     torch.testing.assert_close(fused, composed, atol=2e-5, rtol=1e-5)
 
 
@@ -246,10 +235,5 @@ def test_the_encoder_equals_the_composed_modules(t_h, patch, stride, experts, fi
     valid = observed(9, t_h)
     with torch.inference_mode():
         assert native.encoder_eligible(net, feats)
-        fused = net.encode_agents(feats, valid)
-        previous = native.set_native(False)
-        try:
-            composed = net.encode_agents(feats, valid)
-        finally:
-            native.set_native(previous)
+    fused, composed = both_paths(lambda: net.encode_agents(feats, valid))
     torch.testing.assert_close(fused, composed, atol=3e-5, rtol=1e-5)

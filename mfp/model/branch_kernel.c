@@ -504,20 +504,102 @@ static void run_packs(const Pack *packs, int64_t n) {
     }
 }
 
-/* A buffer of at least `floats` floats owned by the calling thread and kept between calls (a
- * fresh allocation of this size is a fresh mapping, whose page faults cost as much as the
- * packing); concurrent callers each have their own. NULL if it cannot be had. */
-static float *workspace(int64_t floats) {
+/* The packed weights are kept between calls in a buffer the caller owns (one per module,
+ * mfp/model/native.py), behind a header: a signature of the packs (where each source lives and
+ * its shape) and a hash of the sources' contents. A call whose packs and contents hash as the
+ * header says skips the packing. The content hash cannot be skipped: weight averaging swaps
+ * parameters through `.data`, which no version counter sees. Each 32-bit word of every source
+ * enters a polynomial hash (odd multipliers, so any single changed word always changes it;
+ * several changes slip through with probability ~2^-64) in 64 independent lanes, so it runs at
+ * about memory speed: a few microseconds where the packing took ~40-120. */
+enum { HEADER_FLOATS = 64 };
+
+static uint64_t pack_signature(const Pack *packs, int64_t n) {
+    uint64_t h = 0x243f6a8885a308d3ull;
+    for (int64_t j = 0; j < n; ++j) {
+        const uint64_t fields[5] = {(uint64_t)(uintptr_t)packs[j].src, (uint64_t)packs[j].out,
+                                    (uint64_t)packs[j].in, (uint64_t)packs[j].pad,
+                                    (uint64_t)packs[j].copy};
+        for (int f = 0; f < 5; ++f) h = (h ^ fields[f]) * 0x100000001b3ull + (h >> 29);
+    }
+    return h;
+}
+
+/* The hash of pack j's source words, seeded by j (so the packs' hashes can be combined in any
+ * order by XOR without two equal sources cancelling out). */
+static uint64_t pack_hash(const Pack *p, int64_t j) {
+    typedef uint32_t vu_load __attribute__((vector_size(4 * LANES), aligned(4)));
+    vu a[4] = {{0}}, b[4] = {{0}};
+    const uint32_t *w = (const uint32_t *)p->src;
+    const int64_t count = p->out * p->in;
+    int64_t i = 0;
+    for (; i + 4 * LANES <= count; i += 4 * LANES)
+        for (int u = 0; u < 4; ++u) {
+            const vu x = *(const vu_load *)(w + i + u * LANES);
+            a[u] = a[u] * 0x9e3779b1u + x;
+            b[u] = (b[u] ^ x) * 0x85ebca77u + 0x27d4eb2fu;
+        }
+    for (; i < count; ++i) {
+        a[0][0] = a[0][0] * 0x9e3779b1u + w[i];
+        b[0][0] = (b[0][0] ^ w[i]) * 0x85ebca77u + 0x27d4eb2fu;
+    }
+    uint64_t h = 0x9e3779b97f4a7c15ull * (uint64_t)(j + 1);
+    for (int u = 0; u < 4; ++u) {
+        const vu m = hash32(a[u] ^ hash32(b[u] + (uint32_t)u));
+        for (int l = 0; l < LANES; ++l) h = (h ^ m[l]) * 0x100000001b3ull + (h >> 31);
+    }
+    return h;
+}
+
+/* Inside a parallel region: the hash of every pack's source into *total (shared by the
+ * region's threads, zero on entry), the packs shared by the threads. */
+static void content_hash(const Pack *packs, int64_t n, uint64_t *total) {
+    uint64_t mine = 0;
+#pragma omp for schedule(dynamic, 1)
+    for (int64_t j = 0; j < n; ++j) mine ^= pack_hash(packs + j, j);
+#pragma omp atomic
+    *total ^= mine;
+#pragma omp barrier
+}
+
+/* The buffer for `floats` floats of packed weights: the caller's cache where it is large
+ * enough (behind its header), else a buffer of the calling thread kept between calls (a fresh
+ * allocation of this size is a fresh mapping, whose page faults cost as much as the packing).
+ * NULL if it cannot be had. */
+static float *packed_buffer(float *cache, int64_t capacity, int64_t floats) {
     static __thread float *buffer = NULL;
-    static __thread int64_t capacity = 0;
-    if (capacity < floats) {
+    static __thread int64_t size = 0;
+    if (cache != NULL && capacity >= floats + HEADER_FLOATS) return cache + HEADER_FLOATS;
+    if (size < floats) {
         free(buffer);
-        capacity = 0;
+        size = 0;
         buffer = aligned_alloc(4 * LANES, sizeof(float) * (size_t)whole(floats, LANES));
         if (buffer == NULL) return NULL;
-        capacity = floats;
+        size = floats;
     }
     return buffer;
+}
+
+/* Inside a parallel region: whether `packed` is the caller's cache and its header matches
+ * `packs` (then nothing needs packing); `key` (shared by the region's threads, zero on entry)
+ * receives the header to write once the packing is done. Every thread returns the same
+ * answer. */
+static int cache_valid(const float *cache, const float *packed, const Pack *packs, int64_t n,
+                       uint64_t key[2]) {
+    if (cache == NULL || packed != cache + HEADER_FLOATS) return 0;
+    content_hash(packs, n, &key[1]);
+#pragma omp single
+    key[0] = pack_signature(packs, n);
+    /* (the single's barrier publishes key[0]) */
+    const uint64_t *header = (const uint64_t *)cache;
+    return header[0] == key[0] && header[1] == key[1];
+}
+
+/* After a call that packed into the caller's cache: its header, so the next call can skip. */
+static void cache_store(float *cache, const float *packed, const uint64_t key[2]) {
+    if (cache == NULL || packed != cache + HEADER_FLOATS) return;
+    ((uint64_t *)cache)[0] = key[0];
+    ((uint64_t *)cache)[1] = key[1];
 }
 
 /* Lays out the packed weights of B's blocks from `at` (NULL: only counts) into W, appends
@@ -544,10 +626,17 @@ static int64_t branch_packs(const Branch *B, float *at, Packed *W, Pack *packs, 
     return used;
 }
 
+/* Floats of packed weights a branch call needs, for the caller's cache (plus its header). */
+int64_t mfp_stack_cache_floats(const Branch *B) {
+    return branch_packs(B, NULL, NULL, NULL, NULL) + HEADER_FLOATS;
+}
+
 /* The branch's summary states [count][D] (the other kinds: every token's state,
- * [count][L][D]) into `out`; nonzero if a buffer could not be had. */
-int mfp_temporal_branch_forward(const Branch *B, float *out, int threads) {
-    float *packed = workspace(branch_packs(B, NULL, NULL, NULL, NULL));
+ * [count][L][D]) into `out`; `cache` [capacity] the caller's packed-weight cache (NULL: none).
+ * Nonzero if a buffer could not be had. */
+int mfp_temporal_branch_forward(const Branch *B, float *out, int threads, float *cache,
+                                int64_t capacity) {
+    float *packed = packed_buffer(cache, capacity, branch_packs(B, NULL, NULL, NULL, NULL));
     Packed *W = malloc(sizeof(Packed) * (size_t)B->layers);
     Pack *packs = malloc(sizeof(Pack) * (size_t)(4 * B->layers));
     int64_t n_packs = 0;
@@ -557,10 +646,14 @@ int mfp_temporal_branch_forward(const Branch *B, float *out, int threads) {
         return 1;
     }
     branch_packs(B, packed, W, packs, &n_packs);
-    int failed = 0;
+    uint64_t key[2] = {0, 0};
+    int failed = 0, valid = 0;
 #pragma omp parallel num_threads(threads) reduction(| : failed)
     {
-        run_packs(packs, n_packs);
+        const int ok = cache_valid(cache, packed, packs, n_packs, key);
+        if (!ok) run_packs(packs, n_packs);
+#pragma omp master
+        valid = ok;
         Scratch S;
         float *buf = scratch(B, &S);
 #pragma omp for schedule(static)
@@ -574,6 +667,7 @@ int mfp_temporal_branch_forward(const Branch *B, float *out, int threads) {
         }
         free(buf);
     }
+    if (!valid) cache_store(cache, packed, key);
     free(W);
     free(packs);
     return failed;
@@ -750,14 +844,23 @@ static void encode_agent(const Encoder *E, const EncoderPacked *P, const Packed 
     gemm(X->z_hidden, D, 1, D, P->fuse2, D, E->fuse2_b, D, dst, D, PLAIN);
 }
 
-/* Every agent's temporal node [count][D] into `out`; nonzero if a buffer could not be had. */
-int mfp_encode_agents(const Encoder *E, float *out, int threads) {
+/* Floats of the caller's cache for an encoder call (its packed weights and the header). */
+int64_t mfp_encoder_cache_floats(const Encoder *E) {
+    return branch_packs(E->points, NULL, NULL, NULL, NULL)
+           + (E->trends != NULL ? branch_packs(E->trends, NULL, NULL, NULL, NULL) : 0)
+           + encoder_packs(E, NULL, NULL, NULL, NULL) + HEADER_FLOATS;
+}
+
+/* Every agent's temporal node [count][D] into `out`; `cache` [capacity] the caller's
+ * packed-weight cache (NULL: none). Nonzero if a buffer could not be had. */
+int mfp_encode_agents(const Encoder *E, float *out, int threads, float *cache,
+                      int64_t capacity) {
     const Branch *Bp = E->points, *Bt = E->trends;
     const int64_t layers = Bp->layers + (Bt != NULL ? Bt->layers : 0);
     const int64_t size_p = branch_packs(Bp, NULL, NULL, NULL, NULL);
     const int64_t size_t_ = Bt != NULL ? branch_packs(Bt, NULL, NULL, NULL, NULL) : 0;
     const int64_t size_e = encoder_packs(E, NULL, NULL, NULL, NULL);
-    float *packed = workspace(size_p + size_t_ + size_e);
+    float *packed = packed_buffer(cache, capacity, size_p + size_t_ + size_e);
     Packed *W = malloc(sizeof(Packed) * (size_t)layers);
     Pack *packs = malloc(sizeof(Pack) * (size_t)(4 * layers + 8));
     if (packed == NULL || W == NULL || packs == NULL) {
@@ -770,10 +873,14 @@ int mfp_encode_agents(const Encoder *E, float *out, int threads) {
     branch_packs(Bp, packed, W, packs, &n_packs);
     if (Bt != NULL) branch_packs(Bt, packed + size_p, W + Bp->layers, packs, &n_packs);
     encoder_packs(E, packed + size_p + size_t_, &P, packs, &n_packs);
-    int failed = 0;
+    uint64_t key[2] = {0, 0};
+    int failed = 0, valid = 0;
 #pragma omp parallel num_threads(threads) reduction(| : failed)
     {
-        run_packs(packs, n_packs);
+        const int ok = cache_valid(cache, packed, packs, n_packs, key);
+        if (!ok) run_packs(packs, n_packs);
+#pragma omp master
+        valid = ok;
         Scratch Sp, St;
         EncoderScratch X;
         float *bp = scratch(Bp, &Sp);
@@ -792,6 +899,7 @@ int mfp_encode_agents(const Encoder *E, float *out, int threads) {
         free(bt);
         free(bx);
     }
+    if (!valid) cache_store(cache, packed, key);
     free(W);
     free(packs);
     return failed;

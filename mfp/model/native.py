@@ -146,8 +146,12 @@ def _load() -> ctypes.CDLL | None:
         lib.mfp_dropout.argtypes = [ptr, ptr, ptr, i64, f32, u64, cint]
         lib.mfp_gelu_dropout.argtypes = [ptr, ptr, i64, f32, u64, cint]
         lib.mfp_gelu_dropout_backward.argtypes = [ptr, ptr, ptr, i64, f32, u64, cint]
-        lib.mfp_temporal_branch_forward.argtypes = [ctypes.POINTER(_Branch), ptr, cint]
-        lib.mfp_encode_agents.argtypes = [ctypes.POINTER(_Encoder), ptr, cint]
+        lib.mfp_temporal_branch_forward.argtypes = [ctypes.POINTER(_Branch), ptr, cint, ptr, i64]
+        lib.mfp_encode_agents.argtypes = [ctypes.POINTER(_Encoder), ptr, cint, ptr, i64]
+        lib.mfp_stack_cache_floats.argtypes = [ctypes.POINTER(_Branch)]
+        lib.mfp_encoder_cache_floats.argtypes = [ctypes.POINTER(_Encoder)]
+        lib.mfp_stack_cache_floats.restype = i64
+        lib.mfp_encoder_cache_floats.restype = i64
         for fn in (lib.mfp_selective_attention_forward, lib.mfp_selective_attention_backward,
                    lib.mfp_dropout, lib.mfp_gelu_dropout, lib.mfp_gelu_dropout_backward,
                    lib.mfp_temporal_branch_forward, lib.mfp_encode_agents):
@@ -407,8 +411,10 @@ def stack_eligible(stack, tokens: Tensor) -> bool:
     return fits
 
 
-def _block_pointers(stack) -> list[int]:
-    """The kernel's `Block` of every block of `stack`, as one flat list of addresses. Where
+def _block_pointers(stack, keep: list) -> list[int]:
+    """The kernel's `Block` of every block of `stack`, as one flat list of addresses; tensors
+    made for this call (a re-stacked projection) are appended to `keep`, which the caller holds
+    until the kernel returns. Where
     each parameter lives (its module's parameter dict and name) is listed once per module;
     each call reads the parameter found there now (a replaced or re-seated parameter is
     followed) and the stacked projection from `PackedLinear.packed()` (which re-stacks where
@@ -435,6 +441,7 @@ def _block_pointers(stack) -> list[int]:
     addresses: list[int] = []
     for norm_q, attn, gate, rest in listed:
         proj_w, proj_b = attn.self_proj.packed()
+        keep += (proj_w, proj_b)  # (a fresh stack where the layers no longer share storage)
         mix = 0
         if attn.mode == "weighted":
             # (w_1, w_2) = softmax(logits), recomputed each call and kept on the layer until
@@ -448,15 +455,17 @@ def _block_pointers(stack) -> list[int]:
 
 def _stack_problem(stack, tokens: Tensor, valid: Tensor, kind: str,
                    context: Tensor | None = None) -> tuple[_Branch, object]:
-    """The kernel's `Branch` for `stack` on these inputs, and the block array it points to
-    (keep it alive through the call). `tokens` and `context` need unit stride along D;
-    `valid` is bool."""
+    """The kernel's `Branch` for `stack` on these inputs, and what it points to that must stay
+    alive through the call (the block array, tensors made for the call). `tokens` and
+    `context` need unit stride along D; `valid` is bool."""
     first = stack.blocks[0]
     attn = first.attn
     gated = attn.mode == "selective"
     hidden, dim = (attn.gate_hidden if gated else 0), attn.dim
-    addresses = _block_pointers(stack)
+    keep: list = []
+    addresses = _block_pointers(stack, keep)
     blocks = (ctypes.c_void_p * len(addresses))(*addresses)  # layout of `Block[layers]`
+    keep.append(blocks)
     branch = kind == "branch"
     norm = stack.norm
     problem = _Branch(
@@ -471,7 +480,20 @@ def _stack_problem(stack, tokens: Tensor, valid: Tensor, kind: str,
         ctypes.cast(blocks, ctypes.POINTER(_BranchBlock)), _pointer(context),
         *((context.stride(0), context.stride(1), context.shape[1]) if context is not None
           else (0, 0, 0)))
-    return problem, blocks
+    return problem, keep
+
+
+def _packed_cache(module, floats: int) -> Tensor:
+    """The module's buffer for its packed weights (branch_kernel.c keeps them there between
+    calls, behind a header with a hash of the weights' contents, and repacks whenever the
+    weights or their places change): a plain tensor in the module's `__dict__`, not a buffer,
+    so state_dicts, weight averaging and devices never see it."""
+    cache = module.__dict__.get("_native_cache")
+    if cache is None or cache.numel() < floats:
+        with torch.inference_mode(False):
+            cache = torch.zeros(floats, dtype=torch.float32)
+        module.__dict__["_native_cache"] = cache
+    return cache
 
 
 def _run_stack(stack, tokens: Tensor, valid: Tensor, kind: str,
@@ -482,13 +504,15 @@ def _run_stack(stack, tokens: Tensor, valid: Tensor, kind: str,
     if context is not None and context.stride(2) != 1:
         context = context.contiguous()
     valid = valid.to(torch.bool)
-    problem, blocks = _stack_problem(stack, tokens, valid, kind, context)
+    problem, keep = _stack_problem(stack, tokens, valid, kind, context)
     n, length, dim = tokens.shape[0], tokens.shape[1], problem.dim
     out = tokens.new_empty((n, dim) if kind == "branch" else (n, length, dim))
+    cache = _packed_cache(stack, _library.mfp_stack_cache_floats(ctypes.byref(problem)))
     if _library.mfp_temporal_branch_forward(ctypes.byref(problem), out.data_ptr(),
-                                            torch.get_num_threads()):
+                                            torch.get_num_threads(), cache.data_ptr(),
+                                            cache.numel()):
         raise MemoryError("the attention-stack kernel could not allocate its buffers")
-    del blocks
+    del keep  # alive until the kernel returned
     return out
 
 
@@ -611,8 +635,9 @@ def encode_agents(net, feats: Tensor, steps_valid: Tensor) -> Tensor:
         _pointer(windows), *wb(patch1), *wb(patch2), *wb(fuse1), *wb(fuse2),
         ctypes.pointer(points), ctypes.pointer(trends) if trends is not None else None)
     out = feats.new_empty(n, dim)
+    cache = _packed_cache(net, _library.mfp_encoder_cache_floats(ctypes.byref(problem)))
     if _library.mfp_encode_agents(ctypes.byref(problem), out.data_ptr(),
-                                  torch.get_num_threads()):
+                                  torch.get_num_threads(), cache.data_ptr(), cache.numel()):
         raise MemoryError("the agent-encoder kernel could not allocate its buffers")
     del keep_p, keep_t
     return out

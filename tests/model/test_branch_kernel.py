@@ -237,3 +237,30 @@ def test_the_encoder_equals_the_composed_modules(t_h, patch, stride, experts, fi
         assert native.encoder_eligible(net, feats)
     fused, composed = both_paths(lambda: net.encode_agents(feats, valid))
     torch.testing.assert_close(fused, composed, atol=3e-5, rtol=1e-5)
+
+
+def test_the_packed_weight_cache_sees_every_change() -> None:
+    """The packed weights are kept between calls behind a hash of the weights' contents: one
+    changed element of one packed matrix, a copied network (its own parameters, a copy of the
+    cache) and an in-place swap of two rows are each computed with the weights of the call."""
+    import copy
+
+    net = MFPNet(t_h=20, t_f=12).eval()
+    feats, valid = torch.randn(6, 20, 4), observed(6, 20)
+
+    def check(model) -> torch.Tensor:
+        fused, composed = both_paths(lambda: model.encode_agents(feats, valid))
+        torch.testing.assert_close(fused, composed, atol=3e-5, rtol=1e-5)
+        return fused
+
+    first = check(net)
+    with torch.no_grad():
+        net.temporal.points.blocks[0].ffn[3].weight.data[5, 7] += 0.5  # one element, via .data
+    second = check(net)
+    assert not torch.equal(first, second)
+    twin = copy.deepcopy(net)
+    with torch.no_grad():
+        up = twin.temporal.trends.blocks[1].ffn[0].weight
+        up.data[[0, 1]] = up.data[[1, 0]].clone()  # two rows swapped: the same multiset of words
+    assert not torch.equal(check(twin), second)
+    torch.testing.assert_close(check(net), second)  # the original keeps its own weights

@@ -13,9 +13,13 @@ Batch (B) and agent (A) axes are dynamic in every file. `run_export` writes
     model.ts          TorchScript (torch.jit.trace; the forward has no data-dependent control
                       flow, so the trace is the whole program)
     model.pt2         torch.export program (torch.export.load(...).module())
-    model.aoti.pt2    AOTInductor package: the same torch.export program compiled ahead of time
-                      to a C++ shared library (needs a C++ compiler to build, only torch to run:
-                      `AotiRunner(path)`)
+    model.aoti.pt2    AOTInductor package: the network traced by torch.export and compiled
+                      ahead of time to a C++ shared library (needs a C++ compiler to build;
+                      `AotiRunner(path)` runs it). By default (`export.aoti.native_kernels`)
+                      its encoder and attention stacks are calls of mfp's C kernels, the eager
+                      network's fastest path, so running it needs mfp and a C compiler (the
+                      kernel library is built on first use); with `native_kernels=false` it is
+                      the standard operators of model.pt2, and runs with torch alone
     export.json       the parity report: max |exported - eager| per output and file, on padded
                       batches of real scenes of a shape different from the one traced
 
@@ -39,12 +43,14 @@ import json
 import os
 import time
 from collections.abc import Mapping, Sequence
+from contextlib import nullcontext
 from pathlib import Path
 
 import torch
 from torch import Tensor, nn
 
 from mfp.data.batch import Scene, SceneBatch, collate_scenes
+from mfp.model import native
 
 INPUT_NAMES = ("hist", "hist_mask", "agent_mask", "agent_type")
 # scenes in the batch the exporters trace: two, so no size-1 axis gets specialised
@@ -109,12 +115,22 @@ def onnx_available() -> str | None:
     return None
 
 
-def trace_program(net: nn.Module, example: SceneBatch) -> torch.export.ExportedProgram:
-    """torch.export of `net` with symbolic batch and agent axes."""
+def trace_program(net: nn.Module, example: SceneBatch,
+                  native_kernels: bool = False) -> torch.export.ExportedProgram:
+    """torch.export of `net` with symbolic batch and agent axes; with `native_kernels` the
+    program calls mfp's C kernels as the operators `mfp::encode_agents` and
+    `mfp::attention_stack` (`mfp.model.native.graph_kernels`) where the network's shapes allow,
+    else it holds only standard operators (what ONNX and a portable package need)."""
     wrapped = TensorInputs(net).eval()
-    with torch.no_grad():
+    with torch.no_grad(), (native.graph_kernels() if native_kernels else nullcontext()):
         return torch.export.export(wrapped, batch_inputs(example), dynamic_shapes=_dims(),
                                    strict=False)
+
+
+def calls_native_kernels(program: torch.export.ExportedProgram) -> bool:
+    """Whether `program` calls mfp's C kernels (operators of the `mfp` namespace)."""
+    return any(node.op == "call_function" and str(node.target).startswith("mfp.")
+               for node in program.graph.nodes)
 
 
 def export_onnx(net: nn.Module, example: SceneBatch, path: str | Path, opset: int = 18,
@@ -165,12 +181,18 @@ def _signature(example: SceneBatch) -> dict:
 
 
 def export_aoti(net: nn.Module, example: SceneBatch, path: str | Path, options: Mapping,
-                program: torch.export.ExportedProgram | None = None) -> Path:
-    """Compile `net` (from `program` when already traced) into an AOTInductor package at `path`
-    (written to a temporary name and renamed, so a crash never leaves a half-written package).
+                program: torch.export.ExportedProgram | None = None, *,
+                native_kernels: bool = True) -> Path:
+    """Compile `net` into an AOTInductor package at `path` (written to a temporary name and
+    renamed, so a crash never leaves a half-written package).
 
-    options: inductor options, e.g. `aoti_options(...)`. Raises AotiUnavailableError without a
-    C++ compiler (before the trace, which costs seconds).
+    options: inductor options, e.g. `aoti_options(...)`. `native_kernels`: the package calls
+    mfp's C kernels for the encoder and the attention stacks (its own trace; running it then
+    needs `mfp.model.native` importable and its library, built on first use with the machine's
+    C compiler), where the library builds here; False: standard operators only, from
+    `program` when already traced (a package that runs with torch alone). The package's
+    metadata says which (`mfp.native_kernels`). Raises AotiUnavailableError without a C++
+    compiler (before the trace, which costs seconds).
     """
     if (reason := aoti_available()) is not None:
         raise AotiUnavailableError(reason)
@@ -178,11 +200,15 @@ def export_aoti(net: nn.Module, example: SceneBatch, path: str | Path, options: 
     if path.suffix != ".pt2":
         raise ValueError(f"{path}: an AOTInductor package must end in .pt2")
     path.parent.mkdir(parents=True, exist_ok=True)
-    program = program if program is not None else trace_program(net, example)
+    if native_kernels and native.unavailable() is None:
+        program = trace_program(net, example, native_kernels=True)
+    elif program is None or calls_native_kernels(program):
+        program = trace_program(net, example)
     configs = dict(options)
     threads = int(configs.get("cpp.threads", -1))
     metadata = {"mfp.inputs": json.dumps(_signature(example)), "mfp.torch": torch.__version__,
-                "mfp.threads": str(threads if threads > 0 else torch.get_num_threads())}
+                "mfp.threads": str(threads if threads > 0 else torch.get_num_threads()),
+                "mfp.native_kernels": "1" if calls_native_kernels(program) else "0"}
     configs["aot_inductor.metadata"] = metadata
     tmp = path.with_name(f".{path.stem}.{os.getpid()}.pt2")
     try:
@@ -265,8 +291,10 @@ class ModuleRunner:
 
 
 class AotiRunner:
-    """Runs an AOTInductor package (`export_aoti`) on `SceneBatch`es; needs only torch (no
-    compiler, no config, no network code).
+    """Runs an AOTInductor package (`export_aoti`) on `SceneBatch`es; needs no config and no
+    network code: torch alone for a package of standard operators, and mfp's kernel library
+    (`mfp.model.native`, which registers their operators; built on first use with the
+    machine's C compiler) for one that calls them (`native_kernels`, from its metadata).
 
     Each batch is checked against the input signature stored in the package (dtypes, T_h, F):
     the compiled code does not check its inputs. `threads`: the OpenMP threads compiled into the
@@ -287,6 +315,12 @@ class AotiRunner:
         if "mfp.inputs" not in self.metadata:
             raise AotiPackageError(f"{path}: an AOTInductor package without mfp's input "
                                    f"signature (not written by mfp.export); {fix}")
+        self.native_kernels = self.metadata.get("mfp.native_kernels") == "1"
+        if self.native_kernels and (reason := native.unavailable()) is not None:
+            raise AotiPackageError(
+                f"{path} calls mfp's C kernels, which cannot be built here ({reason}); install "
+                f"a C compiler, or rebuild the package without them: python -m mfp.run "
+                f"task=export export.formats=[aoti] export.aoti.native_kernels=false ckpt_path=...")
         self.path = path
         self.signature = json.loads(self.metadata["mfp.inputs"])
         self.threads = int(self.metadata["mfp.threads"])
@@ -359,7 +393,9 @@ def run_export(net: nn.Module, scenes, cfg: Mapping, out_dir: str | Path) -> dic
                         lambda p: ModuleRunner(torch.jit.load(str(p)))),
         "export": ("model.pt2", lambda p: export_program(net, example, p, program),
                    lambda p: ModuleRunner(torch.export.load(str(p)).module())),
-        "aoti": (AOTI_FILE, lambda p: export_aoti(net, example, p, options, program), AotiRunner),
+        "aoti": (AOTI_FILE, lambda p: export_aoti(net, example, p, options, program,
+                                                  native_kernels=bool(aoti["native_kernels"])),
+                 AotiRunner),
     }
     skipped = {"onnx": onnx_available, "aoti": aoti_available}
     failed = []
@@ -378,6 +414,7 @@ def run_export(net: nn.Module, scenes, cfg: Mapping, out_dir: str | Path) -> dic
                                 "max_abs_diff": worst, "per_batch": diffs, "ok": worst <= atol}
         if fmt == "aoti":
             report["files"][fmt]["inductor_options"] = options
+            report["files"][fmt]["native_kernels"] = runner.native_kernels
         if worst > atol:
             failed.append(f"{fmt} ({worst:.2e})")
     (out_dir / "export.json").write_text(json.dumps(report, indent=2))

@@ -24,13 +24,15 @@ from mfp.export import (
     OnnxRunner,
     aoti_available,
     aoti_options,
+    calls_native_kernels,
     export_aoti,
     max_abs_diff,
     onnx_available,
     parity_batches,
     run_export,
+    trace_program,
 )
-from mfp.model import MFPNet
+from mfp.model import MFPNet, native
 
 SMALL = dict(hidden=16, heads=2, gate_hidden=8, ffn_mult=2, dropout=0.0)
 # one layer per stack: an AOTInductor compile of it takes ~40 s of CPU here (most of it g++)
@@ -163,6 +165,56 @@ def test_aoti_package_matches_eager_on_unseen_batch_and_agent_counts(tiny_net, s
             want = tiny_net(batch)
         for _ in range(3):  # an out-of-range read would not show on every call
             assert max(max_abs_diff(runner(batch), want).values()) <= 1e-4
+
+
+# the kernels need widths in whole 16-lane vectors: one layer per stack, 2 heads of 16
+KERNEL_NET = dict(hidden=32, heads=2, gate_hidden=16, ffn_mult=2, dropout=0.0,
+                  temporal_layers=1, social_layers=1, mode_layers=1)
+
+
+@pytest.fixture(scope="module")
+def kernel_package(scenes, tmp_path_factory):
+    """An AOTInductor package whose encoder and attention stacks call mfp's C kernels (the
+    default, export.aoti.native_kernels): (network, report, package path)."""
+    if NO_AOTI is not None:
+        pytest.skip(NO_AOTI)
+    if native.unavailable() is not None:
+        pytest.skip(f"mfp's kernels cannot be built here: {native.unavailable()}")
+    torch.manual_seed(2)
+    kernel_net = _trained(MFPNet(**KERNEL_NET))
+    out = tmp_path_factory.mktemp("aoti_kernels")
+    report = run_export(kernel_net, scenes, composed("export", "formats=[aoti]"), out)
+    return kernel_net, report, out / "model.aoti.pt2"
+
+
+def test_aoti_package_calls_the_kernels_and_matches_eager(kernel_package, scenes) -> None:
+    kernel_net, report, path = kernel_package
+    entry = report["files"]["aoti"]
+    assert entry["ok"] and entry["native_kernels"] is True
+    runner = AotiRunner(path)
+    assert runner.native_kernels and runner.metadata["mfp.native_kernels"] == "1"
+    for batch in (collate_scenes(scenes[3:4]), collate_scenes(scenes)):
+        with torch.inference_mode():
+            want = kernel_net(batch)
+        assert max(max_abs_diff(runner(batch), want).values()) <= 1e-4
+
+
+def test_the_portable_trace_has_standard_operators_only(kernel_package, scenes) -> None:
+    """native_kernels=False (and ONNX, torch.export's .pt2) trace the composed operators; with
+    them the program holds one encoder call and the two stacks."""
+    kernel_net = kernel_package[0]
+    example = collate_scenes(scenes[:2])
+    assert not calls_native_kernels(trace_program(kernel_net, example))
+    ops = [str(n.target) for n in trace_program(kernel_net, example, native_kernels=True).graph.nodes
+           if n.op == "call_function" and str(n.target).startswith("mfp.")]
+    assert sorted(ops) == ["mfp.attention_stack.default"] * 2 + ["mfp.encode_agents.default"]
+
+
+def test_a_kernel_package_without_the_library_is_refused_with_the_fix(kernel_package,
+                                                                     monkeypatch) -> None:
+    monkeypatch.setattr(native, "unavailable", lambda: "no C compiler on PATH")
+    with pytest.raises(AotiPackageError, match="calls mfp's C kernels.*native_kernels=false"):
+        AotiRunner(kernel_package[2])
 
 
 def test_aoti_bench_backend_times_the_package_beside_eager(aoti_exported, scenes,

@@ -699,7 +699,8 @@ typedef struct {
     float filter_eps;
     const float *gate_w, *gate_b;          /* [experts][bins], [experts] */
     const float *mean_proj, *band_proj;    /* [T][T], [experts][T][T] */
-    const int64_t *window_steps;           /* [patches][patch_len] */
+    int64_t patch_stride;                  /* window p covers steps p * stride + j, clamped
+                                              to the last step (TrendPatcher.window_steps) */
     const float *patch1_w, *patch1_b, *patch2_w, *patch2_b;  /* [D][P C], [D], [D][D], [D] */
     const float *fuse1_w, *fuse1_b, *fuse2_w, *fuse2_b;      /* [D][2D or D], [D], [D][D], [D] */
     const Branch *points, *trends;         /* trends NULL without the trend branch */
@@ -829,7 +830,7 @@ static void encode_agent(const Encoder *E, const EncoderPacked *P, const Packed 
         for (int64_t p = 0; p < E->patches; ++p) {
             uint8_t any = 0;
             for (int64_t j = 0; j < P_len; ++j) {
-                const int64_t t = E->window_steps[p * P_len + j];
+                const int64_t at = p * E->patch_stride + j, t = at < T - 1 ? at : T - 1;
                 memcpy(X->windows + p * PC + j * C, e_out + t * C, sizeof(float) * (size_t)C);
                 any |= ok[t];
             }

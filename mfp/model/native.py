@@ -388,7 +388,7 @@ def _fits_branch(block, cross: bool) -> bool:
              *([block.norm_kv] if cross else [])]
     return ((block.norm_kv is not None) == cross and type(act) is torch.nn.GELU
             and act.approximate == "none"
-            # plain layers: their parameters sit in their parameter dicts (_block_pointers)
+            # plain layers: their parameters sit in their parameter dicts (_places)
             and all(type(m) in (torch.nn.Linear, torch.nn.LayerNorm) for m in plain)
             and all(n % 16 == 0 for n in (attn.dim, attn.head_dim, up.out_features, hidden))
             and all(p.dtype == torch.float32 and p.is_contiguous() for p in block.parameters()))
@@ -399,7 +399,7 @@ def stack_eligible(stack, tokens: Tensor) -> bool:
     TemporalBranch, SocialEncoder or ModeQueryDecoder) on `tokens`: eager CPU fp32 inference
     (no autograd, eval mode: no dropout) with the library built, at least one block, and every
     block in the kernel's shapes (`_fits_branch`, checked once per module)."""
-    if torch.is_grad_enabled() or stack.training or not stack.blocks or not eligible(tokens):
+    if torch.is_grad_enabled() or stack.training or not stack.blocks or not _stack_input(tokens):
         return False
     fits = stack.__dict__.get("_native_fits")
     if fits is None:
@@ -411,19 +411,15 @@ def stack_eligible(stack, tokens: Tensor) -> bool:
     return fits
 
 
-def _block_pointers(stack, keep: list) -> list[int]:
-    """The kernel's `Block` of every block of `stack`, as one flat list of addresses; tensors
-    made for this call (a re-stacked projection) are appended to `keep`, which the caller holds
-    until the kernel returns. Where
-    each parameter lives (its module's parameter dict and name) is listed once per module;
-    each call reads the parameter found there now (a replaced or re-seated parameter is
-    followed) and the stacked projection from `PackedLinear.packed()` (which re-stacks where
-    its layers no longer share storage)."""
+def _places(stack) -> list:
+    """Where each parameter of `stack`'s blocks lives (its module and name), listed once per
+    module: each call reads the parameter found in the module's parameter dict now, so a
+    replaced or re-seated parameter is followed (and so is a dict torch.export swaps in
+    while it traces: the dict itself is not kept)."""
     listed = stack.__dict__.get("_native_params")
     if listed is None:
-        def places(*modules) -> list[tuple[dict | None, str]]:
-            return [(None if m is None else m._parameters, name)
-                    for m in modules for name in ("weight", "bias")]
+        def places(*modules) -> list[tuple[torch.nn.Module | None, str]]:
+            return [(m, name) for m in modules for name in ("weight", "bias")]
 
         listed = []
         for block in stack.blocks:
@@ -433,87 +429,179 @@ def _block_pointers(stack, keep: list) -> list[int]:
                            places(attn.gate_out if attn.mode == "selective" else None),
                            places(attn.out, block.norm_ff, up, down, block.norm_kv)))
         stack.__dict__["_native_params"] = listed
+    return listed
 
-    def address(place) -> int:
-        params, name = place
-        return 0 if params is None else params[name].data_ptr()
 
-    addresses: list[int] = []
-    for norm_q, attn, gate, rest in listed:
+def _stack_tensors(stack) -> list[Tensor | None]:
+    """What a stack call reads, in the kernel's order: per block its `Block` fields (17, None
+    for the fields the block has not), then the closing norm's weight and bias and a temporal
+    branch's position embeddings and summary token (None for the spatial stacks). The
+    projection comes from `PackedLinear.packed()` (a fresh stack where the layers no longer
+    share storage) and the weighted mode's mix from its logits, so under a trace both are ops
+    of the graph."""
+    def param(place) -> Tensor | None:
+        module, name = place
+        return None if module is None else module._parameters[name]
+
+    tensors: list[Tensor | None] = []
+    for norm_q, attn, gate, rest in _places(stack):
         proj_w, proj_b = attn.self_proj.packed()
-        keep += (proj_w, proj_b)  # (a fresh stack where the layers no longer share storage)
-        mix = 0
-        if attn.mode == "weighted":
-            # (w_1, w_2) = softmax(logits), recomputed each call and kept on the layer until
-            # the next one, so its address stays valid during this call
-            attn.__dict__["_native_mix"] = weights = attn.mix_logits.softmax(dim=0)
-            mix = weights.data_ptr()
-        addresses += [*map(address, norm_q), proj_w.data_ptr(), proj_b.data_ptr(),
-                      *map(address, gate), mix, *map(address, rest)]
-    return addresses
+        mix = attn.mix_logits.softmax(dim=0) if attn.mode == "weighted" else None
+        tensors += [*map(param, norm_q), proj_w, proj_b, *map(param, gate), mix,
+                    *map(param, rest)]
+    norm = stack.norm._parameters
+    branch = "summary" in stack._parameters
+    tensors += [norm["weight"], norm["bias"],
+                stack._parameters["pos"] if branch else None,
+                stack._parameters["summary"] if branch else None]
+    return tensors
 
 
-def _stack_problem(stack, tokens: Tensor, valid: Tensor, kind: str,
-                   context: Tensor | None = None) -> tuple[_Branch, object]:
-    """The kernel's `Branch` for `stack` on these inputs, and what it points to that must stay
-    alive through the call (the block array, tensors made for the call). `tokens` and
-    `context` need unit stride along D; `valid` is bool."""
-    first = stack.blocks[0]
-    attn = first.attn
-    gated = attn.mode == "selective"
-    hidden, dim = (attn.gate_hidden if gated else 0), attn.dim
-    keep: list = []
-    addresses = _block_pointers(stack, keep)
-    blocks = (ctypes.c_void_p * len(addresses))(*addresses)  # layout of `Block[layers]`
-    keep.append(blocks)
-    branch = kind == "branch"
-    norm = stack.norm
-    problem = _Branch(
-        tokens.shape[0], tokens.shape[1], dim, attn.heads, attn.head_dim, hidden,
-        first.ffn[0].out_features, len(stack.blocks), 2 * hidden + 3 * dim, 0, hidden,
-        hidden + dim, hidden + 2 * dim, hidden + 3 * dim, BRANCH_MODES[attn.mode],
-        _KINDS[kind], attn.scale, first.norm_q.eps, first.norm_ff.eps, norm.eps,
-        tokens.data_ptr(), tokens.stride(0), tokens.stride(1),
-        valid.data_ptr(), valid.stride(0), valid.stride(1),
-        stack.pos.data_ptr() if branch else 0, stack.summary.data_ptr() if branch else 0,
-        norm.weight.data_ptr(), norm.bias.data_ptr(),
-        ctypes.cast(blocks, ctypes.POINTER(_BranchBlock)), _pointer(context),
-        *((context.stride(0), context.stride(1), context.shape[1]) if context is not None
-          else (0, 0, 0)))
-    return problem, keep
+def _stack_settings(stack, kind: str) -> tuple[list[int], list[float]]:
+    """The stack's integer and float settings (kind, mode, widths; scale and epsilons), fixed
+    per module."""
+    settings = stack.__dict__.get("_native_settings")
+    if settings is None or settings[0][0] != _KINDS[kind]:
+        first = stack.blocks[0]
+        attn = first.attn
+        hidden = attn.gate_hidden if attn.mode == "selective" else 0
+        settings = ([_KINDS[kind], BRANCH_MODES[attn.mode], attn.dim, attn.heads, attn.head_dim,
+                     hidden, first.ffn[0].out_features, len(stack.blocks)],
+                    [attn.scale, first.norm_q.eps, first.norm_ff.eps, stack.norm.eps])
+        stack.__dict__["_native_settings"] = settings
+    return settings
 
 
-def _packed_cache(module, floats: int) -> Tensor:
-    """The module's buffer for its packed weights (branch_kernel.c keeps them there between
-    calls, behind a header with a hash of the weights' contents, and repacks whenever the
-    weights or their places change): a plain tensor in the module's `__dict__`, not a buffer,
-    so state_dicts, weight averaging and devices never see it."""
-    cache = module.__dict__.get("_native_cache")
+_BLOCK_FIELDS = len(_BranchBlock._fields_)
+_CACHES: dict[tuple, Tensor] = {}  # packed-weight buffers by the addresses of what they pack
+_CACHE_LIMIT = 32
+
+
+def _packed_cache(key: tuple, floats: int) -> Tensor:
+    """The buffer branch_kernel.c keeps packed weights in between calls for the weights at
+    these addresses (behind a header with a hash of their contents, so a buffer whose weights
+    changed, or whose addresses now hold other tensors, is repacked, never reused stale). The
+    oldest of more than `_CACHE_LIMIT` buffers is dropped."""
+    cache = _CACHES.get(key)
     if cache is None or cache.numel() < floats:
         with torch.inference_mode(False):
             cache = torch.zeros(floats, dtype=torch.float32)
-        module.__dict__["_native_cache"] = cache
+        _CACHES[key] = cache
+        while len(_CACHES) > _CACHE_LIMIT:
+            del _CACHES[next(iter(_CACHES))]
     return cache
 
 
-def _run_stack(stack, tokens: Tensor, valid: Tensor, kind: str,
-               context: Tensor | None = None) -> Tensor:
-    """One kernel call for the attention stack of `stack` (see branch_kernel.c)."""
+def _stack_problem(tokens: Tensor, valid: Tensor, context: Tensor | None,
+             tensors: list[Tensor | None], ints: list[int],
+             floats: list[float]) -> tuple[_Branch, list, tuple]:
+    """The kernel's `Branch` for a stack call, what it points to (keep it alive through the
+    call) and the cache key of its blocks. `tokens` and `context` need unit stride along D."""
+    kind, mode, dim, heads, head_dim, hidden, ffn, layers = ints
+    count = layers * _BLOCK_FIELDS
+    addresses = [0 if t is None else t.data_ptr() for t in tensors]
+    blocks = (ctypes.c_void_p * count)(*addresses[:count])  # layout of `Block[layers]`
+    norm_w, norm_b, pos, summary = addresses[count:count + 4]
+    problem = _Branch(
+        tokens.shape[0], tokens.shape[1], dim, heads, head_dim, hidden, ffn, layers,
+        2 * hidden + 3 * dim, 0, hidden, hidden + dim, hidden + 2 * dim, hidden + 3 * dim,
+        mode, kind, *floats, tokens.data_ptr(), tokens.stride(0), tokens.stride(1),
+        valid.data_ptr(), valid.stride(0), valid.stride(1), pos, summary, norm_w, norm_b,
+        ctypes.cast(blocks, ctypes.POINTER(_BranchBlock)), _pointer(context),
+        *((context.stride(0), context.stride(1), context.shape[1]) if context is not None
+          else (0, 0, 0)))
+    return problem, [blocks, tensors], tuple(addresses[:count])
+
+
+def _require_library() -> None:
+    if _load() is None:
+        raise RuntimeError(f"mfp's C kernels are unavailable here ({_failure}); this graph "
+                           "(an AOTInductor package exported with export.aoti.native_kernels"
+                           "=true, or a compiled model) calls them: install a C compiler, or "
+                           "export with export.aoti.native_kernels=false")
+
+
+def _stack_call(tokens: Tensor, valid: Tensor, context: Tensor | None,
+                tensors: list[Tensor | None], ints: list[int], floats: list[float]) -> Tensor:
+    """One call of mfp_temporal_branch_forward: the stack's output, [N, D] for a temporal
+    branch, else [N, L, D]."""
+    _require_library()
     if tokens.stride(2) != 1:
         tokens = tokens.contiguous()
     if context is not None and context.stride(2) != 1:
         context = context.contiguous()
     valid = valid.to(torch.bool)
-    problem, keep = _stack_problem(stack, tokens, valid, kind, context)
-    n, length, dim = tokens.shape[0], tokens.shape[1], problem.dim
-    out = tokens.new_empty((n, dim) if kind == "branch" else (n, length, dim))
-    cache = _packed_cache(stack, _library.mfp_stack_cache_floats(ctypes.byref(problem)))
+    problem, keep, key = _stack_problem(tokens, valid, context, tensors, ints, floats)
+    n, length, dim = tokens.shape[0], tokens.shape[1], ints[2]
+    out = tokens.new_empty((n, dim) if ints[0] == _KINDS["branch"] else (n, length, dim))
+    cache = _packed_cache(key, _library.mfp_stack_cache_floats(ctypes.byref(problem)))
     if _library.mfp_temporal_branch_forward(ctypes.byref(problem), out.data_ptr(),
                                             torch.get_num_threads(), cache.data_ptr(),
                                             cache.numel()):
         raise MemoryError("the attention-stack kernel could not allocate its buffers")
     del keep  # alive until the kernel returned
     return out
+
+
+# The stack and encoder calls as PyTorch operators, for graphs (`graph_kernels`): torch.export
+# and torch.compile then keep each as one opaque node whose implementation is the same call.
+_STACK_SCHEMA = ("(Tensor tokens, Tensor valid, Tensor? context, Tensor?[] tensors, int[] ints, "
+                 "float[] floats) -> Tensor")
+attention_stack_op = torch.library.custom_op("mfp::attention_stack", _stack_call,
+                                             mutates_args=(), schema=_STACK_SCHEMA)
+
+
+@attention_stack_op.register_fake
+def _(tokens, valid, context, tensors, ints, floats):
+    n, length, dim = tokens.shape[0], tokens.shape[1], ints[2]
+    return tokens.new_empty((n, dim) if ints[0] == _KINDS["branch"] else (n, length, dim))
+
+
+_graph_kernels = False
+
+
+class graph_kernels:
+    """Within this context, torch.export and torch.compile traces of mfp networks keep the
+    stack and encoder kernels as the operators `mfp::attention_stack` / `mfp::encode_agents`
+    (instead of the modules' composed operators). The library is built first; without it the
+    context changes nothing. What a graph traced this way needs to run: this module imported
+    (it registers the operators) and the library (`unavailable()` is None)."""
+
+    def __enter__(self) -> graph_kernels:
+        global _graph_kernels
+        self.previous = _graph_kernels
+        _graph_kernels = unavailable() is None
+        return self
+
+    def __exit__(self, *exc) -> None:
+        global _graph_kernels
+        _graph_kernels = self.previous
+
+
+def _stack_input(x: Tensor) -> bool:
+    """Whether the stack / encoder kernels can take `x`: CPU fp32 outside autocast and JIT
+    tracing, and eager (library built on first use) or inside `graph_kernels` (built then)."""
+    if not (_enabled and x.device.type == "cpu" and x.dtype == torch.float32
+            and not torch.jit.is_tracing() and not torch.jit.is_scripting()
+            and not torch.is_autocast_enabled("cpu")):
+        return False
+    if torch.compiler.is_compiling() or torch.compiler.is_exporting():
+        return _graph_kernels and _library is not None
+    return _load() is not None
+
+
+def _in_graph() -> bool:
+    return torch.compiler.is_compiling() or torch.compiler.is_exporting()
+
+
+def _run_stack(stack, tokens: Tensor, valid: Tensor, kind: str,
+               context: Tensor | None = None) -> Tensor:
+    """`stack`'s blocks and closing norm in one kernel call (an operator in a graph)."""
+    tensors = _stack_tensors(stack)
+    ints, floats = _stack_settings(stack, kind)
+    if _in_graph():
+        return attention_stack_op(tokens, valid, context, tensors, ints, floats)
+    return _stack_call(tokens, valid, context, tensors, ints, floats)
 
 
 def temporal_branch(branch, tokens: Tensor, valid: Tensor) -> Tensor:
@@ -552,10 +640,17 @@ class _Encoder(ctypes.Structure):
         (name, ctypes.c_void_p) for name in ("embed1_w", "embed1_b", "embed2_w", "embed2_b",
                                              "dft", "parseval", "ac")] + [
         ("filter_eps", ctypes.c_float)] + [
+        (name, ctypes.c_void_p) for name in ("gate_w", "gate_b", "mean_proj", "band_proj")] + [
+        ("patch_stride", ctypes.c_int64)] + [
         (name, ctypes.c_void_p) for name in (
-            "gate_w", "gate_b", "mean_proj", "band_proj", "window_steps", "patch1_w",
-            "patch1_b", "patch2_w", "patch2_b", "fuse1_w", "fuse1_b", "fuse2_w", "fuse2_b")] + [
+            "patch1_w", "patch1_b", "patch2_w", "patch2_b", "fuse1_w", "fuse1_b", "fuse2_w",
+            "fuse2_b")] + [
         ("points", ctypes.POINTER(_Branch)), ("trends", ctypes.POINTER(_Branch))]
+
+# the encoder's own tensors, in `_Encoder`'s pointer order
+_ENCODER_TENSORS = ("embed1_w", "embed1_b", "embed2_w", "embed2_b", "dft", "parseval", "ac",
+                    "gate_w", "gate_b", "mean_proj", "band_proj", "patch1_w", "patch1_b",
+                    "patch2_w", "patch2_b", "fuse1_w", "fuse1_b", "fuse2_w", "fuse2_b")
 
 
 def _plain_mlp(mlp) -> bool:
@@ -590,54 +685,102 @@ def encoder_eligible(net, feats: Tensor) -> bool:
     return fits
 
 
-def encode_agents(net, feats: Tensor, steps_valid: Tensor) -> Tensor:
-    """`net.encode_agents(feats, steps_valid)` of an MFPNet in one kernel call: feats
-    [N, T_h, F] fp32, steps_valid [N, T_h] bool -> temporal nodes [N, D]. Call only where
-    `encoder_eligible`."""
+def _encoder_inputs(net, device) -> tuple[list[Tensor | None], list[int], list[float]]:
+    """The encoder call's tensors (its own, `_ENCODER_TENSORS`, then the points and the trends
+    branch's `_stack_tensors`), integer settings (channels, trend, bins, experts, patches,
+    patch length and stride, the points branch's then the trends branch's settings) and float
+    settings (the filter's epsilon, then the branches')."""
     from mfp.model.frequency import MoEFrequencyFilter
 
-    if feats.stride(2) != 1:
-        feats = feats.contiguous()
-    valid = steps_valid.to(torch.bool)
-    if not valid.is_contiguous():
-        valid = valid.contiguous()
     temporal, filt = net.temporal, net.filter
-    n, steps, features = feats.shape
-    dim = temporal.points.pos.shape[1]
-    dummy_tokens = feats.new_empty(0, 1, dim)  # the branches read their tokens from the encoder
-    points, keep_p = _stack_problem(temporal.points, dummy_tokens, valid[:0], "branch")
-    trends, keep_t = (None, None)
     patcher = temporal.patcher
-    if temporal.trends is not None:
-        trends, keep_t = _stack_problem(temporal.trends, dummy_tokens, valid[:0], "branch")
-        trends.length = patcher.num_patches
-    points.length = steps
     moe = isinstance(filt, MoEFrequencyFilter)
-    windows = patcher.window_steps(feats.device) if patcher is not None else None
     embed1, _, embed2 = net.embed.mlp
     fuse1, _, fuse2 = temporal.fuse
     patch1, patch2 = (patcher.mlp[0], patcher.mlp[2]) if patcher is not None else (None, None)
 
-    def wb(layer) -> tuple[int, int]:
-        return (0, 0) if layer is None else (layer.weight.data_ptr(), layer.bias.data_ptr())
+    def wb(layer) -> list[Tensor | None]:
+        return [None, None] if layer is None else [layer.weight, layer.bias]
 
+    own = [*wb(embed1), *wb(embed2),
+           *([filt.dft, filt.parseval, filt.ac, *wb(filt.gate), filt.mean_projection,
+              filt.band_projections] if moe else [None] * 7),
+           *wb(patch1), *wb(patch2), *wb(fuse1), *wb(fuse2)]
+    p_ints, p_floats = _stack_settings(temporal.points, "branch")
+    ints = [temporal.points.pos.shape[1], int(temporal.trends is not None),
+            filt.bins if moe else 0, filt.num_experts if moe else 0,
+            patcher.num_patches if patcher is not None else 0,
+            patcher.patch_len if patcher is not None else 0,
+            patcher.stride if patcher is not None else 0, *p_ints]
+    floats = [filt.eps if moe else 0.0, *p_floats]
+    tensors = own + _stack_tensors(temporal.points)
+    if temporal.trends is not None:
+        t_ints, t_floats = _stack_settings(temporal.trends, "branch")
+        ints += t_ints
+        floats += t_floats
+        tensors += _stack_tensors(temporal.trends)
+    return tensors, ints, floats
+
+
+def _encoder_call(feats: Tensor, valid: Tensor, tensors: list[Tensor | None], ints: list[int],
+                  floats: list[float]) -> Tensor:
+    """One call of mfp_encode_agents: every agent's temporal node [N, D]."""
+    _require_library()
+    if feats.stride(2) != 1:
+        feats = feats.contiguous()
+    valid = valid.to(torch.bool)
+    if not valid.is_contiguous():
+        valid = valid.contiguous()
+    n, steps, features = feats.shape
+    channels, trend, bins, experts, patches, patch_len, stride = ints[:7]
+    own = len(_ENCODER_TENSORS)
+    per_stack = ints[7 + 7] * _BLOCK_FIELDS + 4  # the points branch's layers, its 17 fields each
+    dummy = feats.new_empty(0, 1, channels)  # the branches read their tokens from the encoder
+    points, keep_p, key_p = _stack_problem(dummy, valid[:0], None, tensors[own:own + per_stack],
+                                           ints[7:15], floats[1:5])
+    points.length = steps
+    trends = keep_t = None
+    key_t: tuple = ()
+    if trend:
+        t_tensors = tensors[own + per_stack:]
+        trends, keep_t, key_t = _stack_problem(dummy, valid[:0], None, t_tensors, ints[15:23],
+                                               floats[5:9])
+        trends.length = patches
+    addresses = [0 if t is None else t.data_ptr() for t in tensors[:own]]
+    (embed1_w, embed1_b, embed2_w, embed2_b, dft, parseval, ac, gate_w, gate_b, mean_proj,
+     band_proj, *mlps) = addresses
     problem = _Encoder(
-        n, steps, features, dim, int(trends is not None), filt.bins if moe else 0,
-        filt.num_experts if moe else 0, patcher.num_patches if patcher is not None else 0,
-        patcher.patch_len if patcher is not None else 0,
+        n, steps, features, channels, trend, bins, experts, patches, patch_len,
         feats.data_ptr(), feats.stride(0), feats.stride(1), valid.data_ptr(), valid.stride(0),
-        *wb(embed1), *wb(embed2),
-        filt.dft.data_ptr() if moe else 0, filt.parseval.data_ptr() if moe else 0,
-        filt.ac.data_ptr() if moe else 0, filt.eps if moe else 0.0,
-        *(wb(filt.gate) if moe else (0, 0)),
-        filt.mean_projection.data_ptr() if moe else 0,
-        filt.band_projections.data_ptr() if moe else 0,
-        _pointer(windows), *wb(patch1), *wb(patch2), *wb(fuse1), *wb(fuse2),
+        embed1_w, embed1_b, embed2_w, embed2_b, dft, parseval, ac, floats[0], gate_w, gate_b,
+        mean_proj, band_proj, stride, *mlps,
         ctypes.pointer(points), ctypes.pointer(trends) if trends is not None else None)
-    out = feats.new_empty(n, dim)
-    cache = _packed_cache(net, _library.mfp_encoder_cache_floats(ctypes.byref(problem)))
+    out = feats.new_empty(n, channels)
+    cache = _packed_cache(("encoder", *addresses, *key_p, *key_t),
+                          _library.mfp_encoder_cache_floats(ctypes.byref(problem)))
     if _library.mfp_encode_agents(ctypes.byref(problem), out.data_ptr(),
                                   torch.get_num_threads(), cache.data_ptr(), cache.numel()):
         raise MemoryError("the agent-encoder kernel could not allocate its buffers")
     del keep_p, keep_t
     return out
+
+
+_ENCODER_SCHEMA = ("(Tensor feats, Tensor valid, Tensor?[] tensors, int[] ints, float[] floats)"
+                   " -> Tensor")
+encode_agents_op = torch.library.custom_op("mfp::encode_agents", _encoder_call,
+                                           mutates_args=(), schema=_ENCODER_SCHEMA)
+
+
+@encode_agents_op.register_fake
+def _(feats, valid, tensors, ints, floats):
+    return feats.new_empty(feats.shape[0], ints[0])
+
+
+def encode_agents(net, feats: Tensor, steps_valid: Tensor) -> Tensor:
+    """`net.encode_agents(feats, steps_valid)` of an MFPNet in one kernel call (an operator in a
+    graph): feats [N, T_h, F] fp32, steps_valid [N, T_h] bool -> temporal nodes [N, D]. Call
+    only where `encoder_eligible`."""
+    tensors, ints, floats = _encoder_inputs(net, feats.device)
+    if _in_graph():
+        return encode_agents_op(feats, steps_valid, tensors, ints, floats)
+    return _encoder_call(feats, steps_valid, tensors, ints, floats)

@@ -2,13 +2,15 @@
 an AOTInductor package.
 
 - `eager`: the network's forward as it is (optionally under CPU bf16 autocast).
-- `compile`: `torch.compile(net, dynamic=False)`, one specialised graph per input shape, so each
+- `compile`: `torch.compile(net, dynamic=False)`, traced with mfp's C kernels as operators
+  (`mfp.model.native.graph_kernels`), one specialised graph per input shape, so each
   batch size compiles on its first call; `first_calls` times that call apart (`compile_s`), and
   a graph that fails to compile is reported and dropped, never timed. `compile_options` maps the
   `compile_*` keys of the bench config to inductor options.
 - `onnxruntime`: the network exported to ONNX with `mfp.export` (or `bench.onnx_path`), run in
   an onnxruntime session with every graph optimisation and `bench.threads` intra-op threads.
-- `aoti`: the network compiled ahead of time by AOTInductor (`mfp.export.export_aoti`, dynamic
+- `aoti`: the network compiled ahead of time by AOTInductor (`mfp.export.export_aoti`, its
+  encoder and attention stacks as calls of mfp's C kernels by default, dynamic
   batch and agent axes: one compile serves every batch size and the agent sweep), or the package
   at `bench.aoti_path`; run by `mfp.export.AotiRunner`. The compile is timed apart
   (`backend.compile_s`); its inductor options are the `compile_*` keys' (the C++ wrapper is
@@ -27,6 +29,7 @@ from torch import nn
 from mfp.bench.timing import Runner
 from mfp.data.batch import Scene, SceneBatch, collate_scenes
 from mfp.export import AotiRunner, OnnxRunner, export_aoti, export_onnx, onnx_available
+from mfp.model import native
 
 BACKENDS = ("eager", "compile", "onnxruntime", "aoti")
 # compiled runners: the first call per shape compiles; its time goes into the batch entry under
@@ -78,8 +81,16 @@ def make_runner(net: nn.Module, backend: str, cfg: Mapping, scenes: Sequence[Sce
     if backend == "compile":
         options = compile_options(cfg)
         compiled = torch.compile(net, dynamic=False, options=options or None)
-        return eager_runner(compiled, bf16=bf16), {"compile_mode": cfg["compile_mode"],
-                                                   "inductor_options": options, "dynamic": False}
+        inner = eager_runner(compiled, bf16=bf16)
+
+        def run(batch: SceneBatch) -> dict:
+            # traced (on each shape's first call) with mfp's kernels as operators, as eager
+            # runs them (mfp.model.native.graph_kernels)
+            with native.graph_kernels():
+                return inner(batch)
+
+        return run, {"compile_mode": cfg["compile_mode"], "inductor_options": options,
+                     "dynamic": False, "native_kernels": native.unavailable() is None}
     if backend == "onnxruntime":
         if (reason := onnx_available()) is not None:
             raise RuntimeError(f"bench.backend=onnxruntime needs ONNX: {reason}")

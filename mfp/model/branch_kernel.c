@@ -595,6 +595,16 @@ static int cache_valid(const float *cache, const float *packed, const Pack *pack
     return header[0] == key[0] && header[1] == key[1];
 }
 
+/* Inside a parallel region: the packs run unless the caller's cache already holds them;
+ * *reused (shared) says whether it did. */
+static void pack_or_reuse(const float *cache, const float *packed, const Pack *packs, int64_t n,
+                          uint64_t key[2], int *reused) {
+    const int ok = cache_valid(cache, packed, packs, n, key);
+    if (!ok) run_packs(packs, n);
+#pragma omp master
+    *reused = ok;
+}
+
 /* After a call that packed into the caller's cache: its header, so the next call can skip. */
 static void cache_store(float *cache, const float *packed, const uint64_t key[2]) {
     if (cache == NULL || packed != cache + HEADER_FLOATS) return;
@@ -650,10 +660,7 @@ int mfp_temporal_branch_forward(const Branch *B, float *out, int threads, float 
     int failed = 0, valid = 0;
 #pragma omp parallel num_threads(threads) reduction(| : failed)
     {
-        const int ok = cache_valid(cache, packed, packs, n_packs, key);
-        if (!ok) run_packs(packs, n_packs);
-#pragma omp master
-        valid = ok;
+        pack_or_reuse(cache, packed, packs, n_packs, key, &valid);
         Scratch S;
         float *buf = scratch(B, &S);
 #pragma omp for schedule(static)
@@ -878,10 +885,7 @@ int mfp_encode_agents(const Encoder *E, float *out, int threads, float *cache,
     int failed = 0, valid = 0;
 #pragma omp parallel num_threads(threads) reduction(| : failed)
     {
-        const int ok = cache_valid(cache, packed, packs, n_packs, key);
-        if (!ok) run_packs(packs, n_packs);
-#pragma omp master
-        valid = ok;
+        pack_or_reuse(cache, packed, packs, n_packs, key, &valid);
         Scratch Sp, St;
         EncoderScratch X;
         float *bp = scratch(Bp, &Sp);

@@ -545,16 +545,20 @@ def _stack_call(tokens: Tensor, valid: Tensor, context: Tensor | None,
 
 # The stack and encoder calls as PyTorch operators, for graphs (`graph_kernels`): torch.export
 # and torch.compile then keep each as one opaque node whose implementation is the same call.
-_STACK_SCHEMA = ("(Tensor tokens, Tensor valid, Tensor? context, Tensor?[] tensors, int[] ints, "
-                 "float[] floats) -> Tensor")
-attention_stack_op = torch.library.custom_op("mfp::attention_stack", _stack_call,
-                                             mutates_args=(), schema=_STACK_SCHEMA)
+def _operator(name: str, call, schema: str, fake):
+    op = torch.library.custom_op(name, call, mutates_args=(), schema=schema)
+    op.register_fake(fake)
+    return op
 
 
-@attention_stack_op.register_fake
-def _(tokens, valid, context, tensors, ints, floats):
+def _stack_fake(tokens, valid, context, tensors, ints, floats):
     n, length, dim = tokens.shape[0], tokens.shape[1], ints[2]
     return tokens.new_empty((n, dim) if ints[0] == _KINDS["branch"] else (n, length, dim))
+
+
+attention_stack_op = _operator(
+    "mfp::attention_stack", _stack_call, "(Tensor tokens, Tensor valid, Tensor? context, "
+    "Tensor?[] tensors, int[] ints, float[] floats) -> Tensor", _stack_fake)
 
 
 _graph_kernels = False
@@ -765,15 +769,13 @@ def _encoder_call(feats: Tensor, valid: Tensor, tensors: list[Tensor | None], in
     return out
 
 
-_ENCODER_SCHEMA = ("(Tensor feats, Tensor valid, Tensor?[] tensors, int[] ints, float[] floats)"
-                   " -> Tensor")
-encode_agents_op = torch.library.custom_op("mfp::encode_agents", _encoder_call,
-                                           mutates_args=(), schema=_ENCODER_SCHEMA)
-
-
-@encode_agents_op.register_fake
-def _(feats, valid, tensors, ints, floats):
+def _encoder_fake(feats, valid, tensors, ints, floats):
     return feats.new_empty(feats.shape[0], ints[0])
+
+
+encode_agents_op = _operator(
+    "mfp::encode_agents", _encoder_call, "(Tensor feats, Tensor valid, Tensor?[] tensors, "
+    "int[] ints, float[] floats) -> Tensor", _encoder_fake)
 
 
 def encode_agents(net, feats: Tensor, steps_valid: Tensor) -> Tensor:

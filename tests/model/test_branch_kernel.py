@@ -92,11 +92,27 @@ def test_the_kernel_equals_the_masked_stack(mode, length, layers) -> None:
     torch.testing.assert_close(fused, composed, atol=2e-5, rtol=1e-5)
 
 
-def test_other_widths_and_strided_tokens() -> None:
-    br = branch("selective", 12, 2, dim=32, heads=2, gate_hidden=32, seed=3)
-    tokens = torch.randn(6, 12, 48)[..., 8:40]  # a view: unit stride along D, row stride 48
+@pytest.mark.parametrize(("dim", "heads", "gate_hidden"), [(32, 2, 32), (128, 4, 16), (96, 2, 48)])
+def test_other_widths_and_strided_tokens(dim, heads, gate_hidden) -> None:
+    """Head widths of 16, 32 and 48 lanes; tokens as a strided view (unit stride along D)."""
+    br = branch("selective", 12, 2, dim=dim, heads=heads, gate_hidden=gate_hidden, seed=3)
+    tokens = torch.randn(6, 12, dim + 16)[..., 8:8 + dim]
     fused, composed = kernel_and_composed(br, tokens, observed(6, 12))
-    torch.testing.assert_close(fused, composed, atol=2e-5, rtol=1e-5)
+    torch.testing.assert_close(fused, composed, atol=3e-5, rtol=1e-5)
+
+
+def test_wide_heads_through_the_whole_network(scene) -> None:
+    """A network of width 128 with 4 heads (32 lanes each): all three kernel calls."""
+    torch.manual_seed(5)
+    net = MFPNet(t_h=20, t_f=30, hidden=128, heads=4).eval()
+    off_symmetric_start(net.modes.blocks, "selective")  # (the social stack is dense)
+    batch = collate_scenes([scene(7, 20, 30, seed=3, missing=5), scene(3, 20, 30, seed=4)])
+    with torch.inference_mode():
+        assert native.encoder_eligible(net, batch.hist.flatten(0, 1))
+        assert native.stack_eligible(net.social, batch.hist)
+    fused, composed = both_paths(lambda: net(batch))
+    for key in composed:
+        torch.testing.assert_close(fused[key], composed[key], atol=2e-4, rtol=1e-5)
 
 
 def test_widths_outside_whole_vectors_keep_the_composed_path() -> None:

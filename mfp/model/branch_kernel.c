@@ -31,11 +31,11 @@
  * output is LN(x_summary).
  *
  * The GEMMs compute 4 rows x 64 columns per register tile (the weights' vectors held in
- * registers across the rows) from weights laid out [in][out]: each call first transposes the
- * weights (PyTorch's [out][in]) in 16 x 16 register blocks into a buffer of the calling thread,
- * split over the threads (about 0.4 MB per branch of two blocks, a few microseconds). Packing
- * per call rather than caching the packed copy means nothing can go stale: weight averaging
- * swaps parameters through `.data`, which no version counter sees. Rows are padded to a
+ * registers across the rows) from weights laid out [in][out]: the weights (PyTorch's
+ * [out][in]) are transposed in 16 x 16 register blocks, split over the threads, into a buffer
+ * the caller keeps per set of weights, and reused while a hash of their contents matches
+ * (`pack_or_reuse` below: weight averaging swaps parameters through `.data`, which no version
+ * counter sees, so only the contents can tell). Rows are padded to a
  * multiple of 4 in the scratch, so a tile never needs a remainder path. Widths (D, the
  * feed-forward width, the head width and the gate's hidden width) must be multiples of 16
  * lanes; native.py checks this and otherwise the composed operators run.

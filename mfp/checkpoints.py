@@ -129,14 +129,35 @@ def _section(config_yaml: str | None, section: str):
     return node
 
 
+def _constructor_defaults(node) -> dict:
+    """The keyword defaults of the class a config node instantiates (`_target_`), {} where it
+    cannot be imported or inspected."""
+    import inspect
+
+    target = node.get("_target_") if isinstance(node, dict) else None
+    if not isinstance(target, str):
+        return {}
+    try:
+        cls = hydra.utils.get_class(target)
+        params = inspect.signature(cls).parameters.values()
+    except (ImportError, AttributeError, ValueError, TypeError, hydra.errors.HydraException):
+        return {}
+    return {p.name: p.default for p in params if p.default is not inspect.Parameter.empty}
+
+
 def _config_differences(saved_yaml: str | None, now_yaml: str | None, section: str,
                         ignore: tuple[str, ...] = ()) -> list[str]:
     """`key: saved -> now` for the leaves of `section` (dotted, e.g. `model.net`) that differ
-    between two composed configs, leaving out the leaves named in `ignore`."""
+    between two composed configs, leaving out the leaves named in `ignore`. A key the
+    checkpoint's config lacks (an option added after it was trained) counts as the value its
+    class's constructor defaults to, which is how that checkpoint was built: new options are
+    off by default, so a checkpoint from before one keeps fitting the model until the option
+    is set."""
     try:
         saved, now = _section(saved_yaml, section), _section(now_yaml, section)
     except (yaml.YAMLError, AttributeError):
         return []
+    defaults = {f"{section}.{k}": v for k, v in _constructor_defaults(now).items()}
 
     def leaves(d, prefix):
         if isinstance(d, dict):
@@ -146,6 +167,9 @@ def _config_differences(saved_yaml: str | None, now_yaml: str | None, section: s
             yield prefix, d
 
     a, b = dict(leaves(saved, section)), dict(leaves(now, section))
+    for k in set(b) - set(a):
+        if k in defaults:
+            a[k] = defaults[k]
     return [f"{k}: {a.get(k, '<unset>')} in the checkpoint, {b.get(k, '<unset>')} now"
             for k in sorted(set(a) | set(b))
             if a.get(k) != b.get(k) and k.rsplit(".", 1)[-1] not in ignore]

@@ -76,6 +76,21 @@ def test_resuming_on_other_data_is_refused_naming_both_keys(tmp_path):
     assert check_checkpoint(str(path), other, resume=True, policy="warn")
 
 
+def test_an_option_added_after_training_counts_as_its_default(tmp_path):
+    """A checkpoint written before an MFPNet option existed (its config lacks the key) fits a
+    run that leaves the option at its constructor default, and not one that sets it."""
+    before = ("model:\n  net:\n    _target_: mfp.model.network.MFPNet\n    hidden: 16\n")
+    path = lightning_checkpoint(MFPNet(**SMALL), tmp_path / "old.ckpt", mfp={"config": before})
+
+    def now(shared_offset: bool) -> dict:
+        return {"config": before + f"    shared_offset: {str(shared_offset).lower()}\n"}
+
+    assert check_checkpoint(str(path), now(False)) is not None
+    with pytest.raises(CheckpointMismatchError,
+                       match="model.net.shared_offset: False in the checkpoint, True now"):
+        check_checkpoint(str(path), now(True))
+
+
 def test_ckpt_path_last_and_missing_paths(tmp_path):
     assert resolve_checkpoint(None, tmp_path) is None
     with pytest.raises(FileNotFoundError, match="hydra.run.dir=<that run dir> ckpt_path=last"):

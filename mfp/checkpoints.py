@@ -14,6 +14,7 @@ position (see `TrajectoryLitModule.on_save_checkpoint` and `TrajectoryDataModule
 
 from __future__ import annotations
 
+import inspect
 import logging
 import os
 from pathlib import Path
@@ -132,8 +133,6 @@ def _section(config_yaml: str | None, section: str):
 def _constructor_defaults(node) -> dict:
     """The keyword defaults of the class a config node instantiates (`_target_`), {} where it
     cannot be imported or inspected."""
-    import inspect
-
     target = node.get("_target_") if isinstance(node, dict) else None
     if not isinstance(target, str):
         return {}

@@ -382,8 +382,9 @@ def run_export(net: nn.Module, scenes, cfg: Mapping, out_dir: str | Path) -> dic
     report = {"atol": atol, "torch": torch.__version__, "files": {},
               "check_batches": [list(b.hist.shape[:2]) for b in checks],
               "example_batch": list(example.hist.shape[:2])}
-    # one torch.export trace serves both the .pt2 file and the ONNX exporter
-    program = trace_program(net, example) if {"onnx", "export", "aoti"} & set(formats) else None
+    # one torch.export trace serves the .pt2 file, the ONNX exporter and a package of standard
+    # operators (a package with the kernels traces its own; export_aoti traces what it lacks)
+    program = trace_program(net, example) if {"onnx", "export"} & set(formats) else None
     aoti = cfg["aoti"]
     options = aoti_options(aoti["freezing"], aoti["max_autotune"], aoti["threads"])
     writers = {

@@ -49,8 +49,6 @@
 
 #include "kernel_vectors.h"
 
-typedef float vf_load __attribute__((vector_size(4 * LANES), aligned(4)));
-
 /* One attention block's parameters, as native._BranchBlock passes them (field for field).
  * Weights are PyTorch's [out][in], contiguous; the kernel packs them. */
 typedef struct {
@@ -103,28 +101,11 @@ enum { BRANCH = 0, SOCIAL = 1, CROSS = 2 };
 
 static inline int64_t whole(int64_t n, int64_t unit) { return (n + unit - 1) / unit * unit; }
 
-static inline float lane_sum(vf x) {
-    float s = 0.0f;
-    for (int i = 0; i < LANES; ++i) s += x[i];
-    return s;
+/* exact GELU, x Phi(x) (`normal_cdf`, the formula of the training kernels' GELU) */
+static inline vf vgelu(vf x) {
+    vf density;
+    return x * normal_cdf(x, &density);
 }
-
-/* erf lane by lane: Abramowitz and Stegun 7.1.26 (absolute error below 1.5e-7), the formula
- * ATen's vectorised CPU erf uses. */
-static inline vf verf(vf x) {
-    const vi sign_bit = (vi){0} + (int32_t)0x80000000u;  /* (splat(-0.0f) would be +0.0f) */
-    const vi sign = (vi)x & sign_bit;
-    const vf ax = (vf)((vi)x & ~sign_bit);
-    const vf t = 1.0f / (0.3275911f * ax + 1.0f);
-    vf r = 1.061405429f * t - 1.453152027f;
-    r = r * t + 1.421413741f;
-    r = r * t - 0.284496736f;
-    r = r * t + 0.254829592f;
-    const vf y = 1.0f - r * t * vexp(-ax * ax);
-    return (vf)((vi)y | sign);
-}
-
-static inline vf vgelu(vf x) { return 0.5f * x * (1.0f + verf(x * 0.70710678118654752f)); }
 
 enum { PLAIN = 0, GELU = 1, ADD = 2, RELU = 4 };
 
@@ -137,12 +118,12 @@ static inline __attribute__((always_inline)) void tile(
 #pragma GCC unroll 4
     for (int r = 0; r < R; ++r)
 #pragma GCC unroll 4
-        for (int c = 0; c < C; ++c) acc[r][c] = *(const vf_load *)(b + c * LANES);
+        for (int c = 0; c < C; ++c) acc[r][c] = *(const vf_unaligned *)(b + c * LANES);
     for (int64_t k = 0; k < depth; ++k) {
         vf wk[4];
 #pragma GCC unroll 4
         for (int c = 0; c < C; ++c) {
-            wk[c] = *(const vf_load *)(w + k * ldw + c * LANES);
+            wk[c] = *(const vf_unaligned *)(w + k * ldw + c * LANES);
             /* keep the weights in a register: folded into each row's FMA as a memory operand,
              * they would be loaded once per row (16 loads per 12 FMAs, load-bound) */
             __asm__("" : "+v"(wk[c]));
@@ -161,7 +142,7 @@ static inline __attribute__((always_inline)) void tile(
             vf v = acc[r][c];
             if (flags & GELU) v = vgelu(v);
             if (flags & RELU) v = keep_where(v, v > 0.0f);
-            vf_load *dst = (vf_load *)(y + r * ldy + c * LANES);
+            vf_unaligned *dst = (vf_unaligned *)(y + r * ldy + c * LANES);
             *dst = (flags & ADD) ? *dst + v : v;
         }
 }
@@ -200,18 +181,18 @@ static void layer_norm(const float *x, float *y, int64_t rows, int64_t dim, cons
         const float *xr = x + r * dim;
         float *yr = y + r * dim;
         vf sum = {0};
-        for (int64_t c = 0; c < chunks; ++c) sum += *(const vf_load *)(xr + c * LANES);
+        for (int64_t c = 0; c < chunks; ++c) sum += *(const vf_unaligned *)(xr + c * LANES);
         const float mean = lane_sum(sum) / (float)dim;
         vf sq = {0};
         for (int64_t c = 0; c < chunks; ++c) {
-            vf d = *(const vf_load *)(xr + c * LANES) - mean;
+            vf d = *(const vf_unaligned *)(xr + c * LANES) - mean;
             sq += d * d;
         }
         const float inv = 1.0f / sqrtf(lane_sum(sq) / (float)dim + eps);
         for (int64_t c = 0; c < chunks; ++c)
-            *(vf_load *)(yr + c * LANES) = (*(const vf_load *)(xr + c * LANES) - mean) * inv
-                                      * *(const vf_load *)(w + c * LANES)
-                                      + *(const vf_load *)(b + c * LANES);
+            *(vf_unaligned *)(yr + c * LANES) = (*(const vf_unaligned *)(xr + c * LANES) - mean) * inv
+                                      * *(const vf_unaligned *)(w + c * LANES)
+                                      + *(const vf_unaligned *)(b + c * LANES);
     }
 }
 
@@ -227,7 +208,7 @@ static float *scratch(const Branch *B, Scratch *S) {
     const int64_t rows = whole(most, 4), kp = whole(most, LANES);
     const int64_t ctx_rows = B->kind == CROSS ? rows : 0;
     const int64_t sizes[] = {rows * B->dim, rows * B->dim, rows * B->proj_width, rows * B->dim,
-                             rows * B->ffn, B->dim * kp, whole(B->gate_hidden, 1) * kp, kp, kp,
+                             rows * B->ffn, B->dim * kp, B->gate_hidden * kp, kp, kp,
                              kp, kp, ctx_rows * B->dim, ctx_rows * B->dim,
                              ctx_rows * B->proj_width};
     int64_t total = 0;
@@ -307,11 +288,9 @@ static void attend(const Branch *B, const Block *K, const Scratch *S, const floa
                     s = keep_where(s, allowed) + keep_where(splat(-INFINITY), ~allowed);
                 }
                 *(vf *)(S->scores + ch * LANES) = s;
-                vi greater = s > tops;
-                tops = (vf)(((vi)s & greater) | ((vi)tops & ~greater));
+                tops = vmax(tops, s);
             }
-            float top = tops[0];
-            for (int i = 1; i < LANES; ++i) top = tops[i] > top ? tops[i] : top;
+            const float top = lane_max(tops);
             vf totals = {0};
             if (B->mode != 2) {
                 for (int64_t ch = 0; ch < chunks; ++ch) {
@@ -346,13 +325,13 @@ static void attend(const Branch *B, const Block *K, const Scratch *S, const floa
                 vf o0 = {0}, o1 = {0}, o2 = {0}, o3 = {0};
                 int64_t k = 0;
                 for (; k + 4 <= keys; k += 4) {
-                    o0 += wt[k] * *(const vf_load *)(vals + k * pw + dc);
-                    o1 += wt[k + 1] * *(const vf_load *)(vals + (k + 1) * pw + dc);
-                    o2 += wt[k + 2] * *(const vf_load *)(vals + (k + 2) * pw + dc);
-                    o3 += wt[k + 3] * *(const vf_load *)(vals + (k + 3) * pw + dc);
+                    o0 += wt[k] * *(const vf_unaligned *)(vals + k * pw + dc);
+                    o1 += wt[k + 1] * *(const vf_unaligned *)(vals + (k + 1) * pw + dc);
+                    o2 += wt[k + 2] * *(const vf_unaligned *)(vals + (k + 2) * pw + dc);
+                    o3 += wt[k + 3] * *(const vf_unaligned *)(vals + (k + 3) * pw + dc);
                 }
-                for (; k < keys; ++k) o0 += wt[k] * *(const vf_load *)(vals + k * pw + dc);
-                *(vf_load *)(out + h * d + dc) = (o0 + o1) + (o2 + o3);
+                for (; k < keys; ++k) o0 += wt[k] * *(const vf_unaligned *)(vals + k * pw + dc);
+                *(vf_unaligned *)(out + h * d + dc) = (o0 + o1) + (o2 + o3);
             }
         }
     }
@@ -440,7 +419,7 @@ static void agent(const Branch *B, const Packed *W, const Scratch *S, int64_t i,
  * pairs, two two-vector shuffles per pair and round, all in registers. */
 static void transpose16(const float *src, int64_t ld_src, float *dst, int64_t ld_dst) {
     vf r[LANES];
-    for (int i = 0; i < LANES; ++i) r[i] = *(const vf_load *)(src + i * ld_src);
+    for (int i = 0; i < LANES; ++i) r[i] = *(const vf_unaligned *)(src + i * ld_src);
 #define ROUND(s, lo, hi)                                                      \
     for (int i = 0; i < LANES; ++i)                                           \
         if (!(i & (s))) {                                                     \
@@ -457,7 +436,7 @@ static void transpose16(const float *src, int64_t ld_src, float *dst, int64_t ld
     ROUND(1, ((vi){0, 16, 2, 18, 4, 20, 6, 22, 8, 24, 10, 26, 12, 28, 14, 30}),
           ((vi){1, 17, 3, 19, 5, 21, 7, 23, 9, 25, 11, 27, 13, 29, 15, 31}))
 #undef ROUND
-    for (int i = 0; i < LANES; ++i) *(vf_load *)(dst + i * ld_dst) = r[i];
+    for (int i = 0; i < LANES; ++i) *(vf_unaligned *)(dst + i * ld_dst) = r[i];
 }
 
 /* dst[k][o] = w[o][k] for the 16 rows o0 .. o0 + 15 of w [out][in] (in a multiple of 16) */
@@ -562,31 +541,16 @@ static void content_hash(const Pack *packs, int64_t n, uint64_t *total) {
 #pragma omp barrier
 }
 
-/* The buffer for `floats` floats of packed weights: the caller's cache where it is large
- * enough (behind its header), else a buffer of the calling thread kept between calls (a fresh
- * allocation of this size is a fresh mapping, whose page faults cost as much as the packing).
- * NULL if it cannot be had. */
+/* The packed weights' place in the caller's cache (behind its header), NULL where `capacity`
+ * is too small for `floats` of them. */
 static float *packed_buffer(float *cache, int64_t capacity, int64_t floats) {
-    static __thread float *buffer = NULL;
-    static __thread int64_t size = 0;
-    if (cache != NULL && capacity >= floats + HEADER_FLOATS) return cache + HEADER_FLOATS;
-    if (size < floats) {
-        free(buffer);
-        size = 0;
-        buffer = aligned_alloc(4 * LANES, sizeof(float) * (size_t)whole(floats, LANES));
-        if (buffer == NULL) return NULL;
-        size = floats;
-    }
-    return buffer;
+    return cache != NULL && capacity >= floats + HEADER_FLOATS ? cache + HEADER_FLOATS : NULL;
 }
 
-/* Inside a parallel region: whether `packed` is the caller's cache and its header matches
- * `packs` (then nothing needs packing); `key` (shared by the region's threads, zero on entry)
- * receives the header to write once the packing is done. Every thread returns the same
- * answer. */
-static int cache_valid(const float *cache, const float *packed, const Pack *packs, int64_t n,
-                       uint64_t key[2]) {
-    if (cache == NULL || packed != cache + HEADER_FLOATS) return 0;
+/* Inside a parallel region: whether the cache's header matches `packs` (then nothing needs
+ * packing); `key` (shared by the region's threads, zero on entry) receives the header to write
+ * once the packing is done. Every thread returns the same answer. */
+static int cache_valid(const float *cache, const Pack *packs, int64_t n, uint64_t key[2]) {
     content_hash(packs, n, &key[1]);
 #pragma omp single
     key[0] = pack_signature(packs, n);
@@ -597,17 +561,16 @@ static int cache_valid(const float *cache, const float *packed, const Pack *pack
 
 /* Inside a parallel region: the packs run unless the caller's cache already holds them;
  * *reused (shared) says whether it did. */
-static void pack_or_reuse(const float *cache, const float *packed, const Pack *packs, int64_t n,
-                          uint64_t key[2], int *reused) {
-    const int ok = cache_valid(cache, packed, packs, n, key);
+static void pack_or_reuse(const float *cache, const Pack *packs, int64_t n, uint64_t key[2],
+                          int *reused) {
+    const int ok = cache_valid(cache, packs, n, key);
     if (!ok) run_packs(packs, n);
 #pragma omp master
     *reused = ok;
 }
 
 /* After a call that packed into the caller's cache: its header, so the next call can skip. */
-static void cache_store(float *cache, const float *packed, const uint64_t key[2]) {
-    if (cache == NULL || packed != cache + HEADER_FLOATS) return;
+static void cache_store(float *cache, const uint64_t key[2]) {
     ((uint64_t *)cache)[0] = key[0];
     ((uint64_t *)cache)[1] = key[1];
 }
@@ -642,8 +605,8 @@ int64_t mfp_stack_cache_floats(const Branch *B) {
 }
 
 /* The branch's summary states [count][D] (the other kinds: every token's state,
- * [count][L][D]) into `out`; `cache` [capacity] the caller's packed-weight cache (NULL: none).
- * Nonzero if a buffer could not be had. */
+ * [count][L][D]) into `out`; `cache` [capacity] the caller's packed-weight cache, at least
+ * mfp_stack_cache_floats. Nonzero if a buffer could not be had or the cache is too small. */
 int mfp_temporal_branch_forward(const Branch *B, float *out, int threads, float *cache,
                                 int64_t capacity) {
     float *packed = packed_buffer(cache, capacity, branch_packs(B, NULL, NULL, NULL, NULL));
@@ -660,7 +623,7 @@ int mfp_temporal_branch_forward(const Branch *B, float *out, int threads, float 
     int failed = 0, valid = 0;
 #pragma omp parallel num_threads(threads) reduction(| : failed)
     {
-        pack_or_reuse(cache, packed, packs, n_packs, key, &valid);
+        pack_or_reuse(cache, packs, n_packs, key, &valid);
         Scratch S;
         float *buf = scratch(B, &S);
 #pragma omp for schedule(static)
@@ -674,7 +637,7 @@ int mfp_temporal_branch_forward(const Branch *B, float *out, int threads, float 
         }
         free(buf);
     }
-    if (!valid) cache_store(cache, packed, key);
+    if (!valid) cache_store(cache, key);
     free(W);
     free(packs);
     return failed;
@@ -860,7 +823,8 @@ int64_t mfp_encoder_cache_floats(const Encoder *E) {
 }
 
 /* Every agent's temporal node [count][D] into `out`; `cache` [capacity] the caller's
- * packed-weight cache (NULL: none). Nonzero if a buffer could not be had. */
+ * packed-weight cache, at least mfp_encoder_cache_floats. Nonzero if a buffer could not be had
+ * or the cache is too small. */
 int mfp_encode_agents(const Encoder *E, float *out, int threads, float *cache,
                       int64_t capacity) {
     const Branch *Bp = E->points, *Bt = E->trends;
@@ -885,7 +849,7 @@ int mfp_encode_agents(const Encoder *E, float *out, int threads, float *cache,
     int failed = 0, valid = 0;
 #pragma omp parallel num_threads(threads) reduction(| : failed)
     {
-        pack_or_reuse(cache, packed, packs, n_packs, key, &valid);
+        pack_or_reuse(cache, packs, n_packs, key, &valid);
         Scratch Sp, St;
         EncoderScratch X;
         float *bp = scratch(Bp, &Sp);
@@ -904,7 +868,7 @@ int mfp_encode_agents(const Encoder *E, float *out, int threads, float *cache,
         free(bt);
         free(bx);
     }
-    if (!valid) cache_store(cache, packed, key);
+    if (!valid) cache_store(cache, key);
     free(W);
     free(packs);
     return failed;

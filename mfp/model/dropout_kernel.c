@@ -32,27 +32,6 @@
 
 enum op { DROPOUT, GELU_DROPOUT, GELU_DROPOUT_BACKWARD };
 
-static inline vf vabs(vf x) { return (vf)((vi)x & 0x7fffffff); }
-
-/* GELU's normal CDF Phi(x) and density phi(x) from one exponential: for z = |x| / sqrt 2,
- * erfc(z) = t P(t) e^(-z^2) with t = 1 / (1 + 0.3275911 z) (Abramowitz & Stegun 7.1.26,
- * absolute error below 1.5e-7) and phi(x) = e^(-z^2) / sqrt(2 pi); Phi(x) is erfc(z) / 2 for
- * x <= 0 and 1 minus that for x > 0 (the tail is computed directly, not as 1 - 1 + tiny). */
-static inline vf normal_cdf(vf x, vf *density) {
-    const vf z = vabs(x) * 0.70710678118654752f;
-    const vf t = 1.0f / (1.0f + 0.3275911f * z);
-    vf poly = splat(1.061405429f);
-    poly = poly * t - 1.453152027f;
-    poly = poly * t + 1.421413741f;
-    poly = poly * t - 0.284496736f;
-    poly = poly * t + 0.254829592f;
-    const vf gauss = vexp(-(z * z));
-    const vf tail = 0.5f * t * poly * gauss;
-    const vi positive = x > 0.0f;
-    *density = gauss * 0.39894228040143268f;
-    return keep_where(1.0f - tail, positive) + keep_where(tail, ~positive);
-}
-
 /* 16 outputs of `op` from a[0 .. 15] and b[0 .. 15] (b: the base, or GELU's input in the
  * backward), the elements index .. index + 15 */
 static inline vf block(enum op op, const float *a, const float *b, uint64_t index, float p,

@@ -1,6 +1,7 @@
 /* What mfp's C kernels share (mfp/model/native.py builds them into one library): the vector
  * types of gcc's vector extension, 16 fp32 lanes per vector (one AVX-512 register; gcc splits
- * it on narrower vector units), and the hashed uniforms their dropout masks are drawn from. */
+ * it on narrower vector units), lane reductions, e^x and the normal CDF of GELU, and the
+ * hashed uniforms their dropout masks are drawn from. */
 #ifndef MFP_KERNEL_VECTORS_H
 #define MFP_KERNEL_VECTORS_H
 
@@ -60,6 +61,52 @@ static inline vf uniforms(uint64_t seed, uint64_t start) {
     const uint32_t salt = (uint32_t)(seed >> 32) ^ (uint32_t)(start >> 32);
     vu bits = hash32(hash32((lane + (uint32_t)start) ^ (uint32_t)seed) + salt) >> 8;
     return __builtin_convertvector((vi)bits, vf) * 0x1p-24f;
+}
+
+static inline vf vmax(vf a, vf b) {
+    vi greater = a > b;
+    return (vf)(((vi)a & greater) | ((vi)b & ~greater));
+}
+
+/* the largest lane and the sum of the lanes, by halving (four shuffles, not 15 dependent
+ * scalar steps) */
+#define HALVES(x, op)                                                                     \
+    x = op(x, __builtin_shuffle(x, (vi){8, 9, 10, 11, 12, 13, 14, 15, 0, 1, 2, 3, 4, 5, 6, 7})); \
+    x = op(x, __builtin_shuffle(x, (vi){4, 5, 6, 7, 0, 1, 2, 3, 12, 13, 14, 15, 8, 9, 10, 11})); \
+    x = op(x, __builtin_shuffle(x, (vi){2, 3, 0, 1, 6, 7, 4, 5, 10, 11, 8, 9, 14, 15, 12, 13})); \
+    x = op(x, __builtin_shuffle(x, (vi){1, 0, 3, 2, 5, 4, 7, 6, 9, 8, 11, 10, 13, 12, 15, 14}))
+
+static inline vf vadd(vf a, vf b) { return a + b; }
+
+static inline float lane_max(vf x) {
+    HALVES(x, vmax);
+    return x[0];
+}
+
+static inline float lane_sum(vf x) {
+    HALVES(x, vadd);
+    return x[0];
+}
+
+static inline vf vabs(vf x) { return (vf)((vi)x & 0x7fffffff); }
+
+/* GELU's normal CDF Phi(x) and density phi(x) from one exponential: for z = |x| / sqrt 2,
+ * erfc(z) = t P(t) e^(-z^2) with t = 1 / (1 + 0.3275911 z) (Abramowitz & Stegun 7.1.26,
+ * absolute error below 1.5e-7) and phi(x) = e^(-z^2) / sqrt(2 pi); Phi(x) is erfc(z) / 2 for
+ * x <= 0 and 1 minus that for x > 0 (the tail is computed directly, not as 1 - 1 + tiny). */
+static inline vf normal_cdf(vf x, vf *density) {
+    const vf z = vabs(x) * 0.70710678118654752f;
+    const vf t = 1.0f / (1.0f + 0.3275911f * z);
+    vf poly = splat(1.061405429f);
+    poly = poly * t - 1.453152027f;
+    poly = poly * t + 1.421413741f;
+    poly = poly * t - 0.284496736f;
+    poly = poly * t + 0.254829592f;
+    const vf gauss = vexp(-(z * z));
+    const vf tail = 0.5f * t * poly * gauss;
+    const vi positive = x > 0.0f;
+    *density = gauss * 0.39894228040143268f;
+    return keep_where(1.0f - tail, positive) + keep_where(tail, ~positive);
 }
 
 #endif

@@ -170,14 +170,24 @@ def unavailable() -> str | None:
     return _failure
 
 
+def _in_graph() -> bool:
+    """Whether torch.compile or torch.export is tracing."""
+    return torch.compiler.is_compiling() or torch.compiler.is_exporting()
+
+
+def _kernel_input(x: Tensor) -> bool:
+    """Whether any kernel can take `x`: kernels on, CPU fp32, outside autocast and JIT
+    tracing."""
+    return (_enabled and x.device.type == "cpu" and x.dtype == torch.float32
+            and not torch.jit.is_tracing() and not torch.jit.is_scripting()
+            and not torch.is_autocast_enabled("cpu"))
+
+
 def eligible(x: Tensor) -> bool:
     """Whether the kernels (`score_map`, and the dropouts of `mfp.model.dropout`) can run for
     the input `x`: eager CPU fp32 (inference or training) with the library built. Cheap tests
     first; the build happens on the first call that passes them."""
-    return (_enabled and x.device.type == "cpu" and x.dtype == torch.float32
-            and not torch.jit.is_tracing() and not torch.jit.is_scripting()
-            and not torch.compiler.is_compiling() and not torch.compiler.is_exporting()
-            and not torch.is_autocast_enabled("cpu") and _load() is not None)
+    return _kernel_input(x) and not _in_graph() and _load() is not None
 
 
 class _Problem(ctypes.Structure):
@@ -459,9 +469,9 @@ def _stack_tensors(stack) -> list[Tensor | None]:
 
 def _stack_settings(stack, kind: str) -> tuple[list[int], list[float]]:
     """The stack's integer and float settings (kind, mode, widths; scale and epsilons), fixed
-    per module."""
+    per module (a module is always run as the same kind)."""
     settings = stack.__dict__.get("_native_settings")
-    if settings is None or settings[0][0] != _KINDS[kind]:
+    if settings is None:
         first = stack.blocks[0]
         attn = first.attn
         hidden = attn.gate_hidden if attn.mode == "selective" else 0
@@ -521,6 +531,12 @@ def _require_library() -> None:
                            "export with export.aoti.native_kernels=false")
 
 
+def _stack_out_shape(tokens: Tensor, ints: list[int]) -> tuple:
+    """[N, D] for a temporal branch (its summary states), else [N, L, D]."""
+    n, length, dim = tokens.shape[0], tokens.shape[1], ints[2]
+    return (n, dim) if ints[0] == _KINDS["branch"] else (n, length, dim)
+
+
 def _stack_call(tokens: Tensor, valid: Tensor, context: Tensor | None,
                 tensors: list[Tensor | None], ints: list[int], floats: list[float]) -> Tensor:
     """One call of mfp_temporal_branch_forward: the stack's output, [N, D] for a temporal
@@ -532,13 +548,12 @@ def _stack_call(tokens: Tensor, valid: Tensor, context: Tensor | None,
         context = context.contiguous()
     valid = valid.to(torch.bool)
     problem, keep, key = _stack_problem(tokens, valid, context, tensors, ints, floats)
-    n, length, dim = tokens.shape[0], tokens.shape[1], ints[2]
-    out = tokens.new_empty((n, dim) if ints[0] == _KINDS["branch"] else (n, length, dim))
+    out = tokens.new_empty(_stack_out_shape(tokens, ints))
     cache = _packed_cache(key, _library.mfp_stack_cache_floats(ctypes.byref(problem)))
     if _library.mfp_temporal_branch_forward(ctypes.byref(problem), out.data_ptr(),
                                             torch.get_num_threads(), cache.data_ptr(),
                                             cache.numel()):
-        raise MemoryError("the attention-stack kernel could not allocate its buffers")
+        raise MemoryError("the attention-stack kernel could not allocate its scratch buffers")
     del keep  # alive until the kernel returned
     return out
 
@@ -552,8 +567,7 @@ def _operator(name: str, call, schema: str, fake):
 
 
 def _stack_fake(tokens, valid, context, tensors, ints, floats):
-    n, length, dim = tokens.shape[0], tokens.shape[1], ints[2]
-    return tokens.new_empty((n, dim) if ints[0] == _KINDS["branch"] else (n, length, dim))
+    return tokens.new_empty(_stack_out_shape(tokens, ints))
 
 
 attention_stack_op = _operator(
@@ -583,19 +597,13 @@ class graph_kernels:
 
 
 def _stack_input(x: Tensor) -> bool:
-    """Whether the stack / encoder kernels can take `x`: CPU fp32 outside autocast and JIT
-    tracing, and eager (library built on first use) or inside `graph_kernels` (built then)."""
-    if not (_enabled and x.device.type == "cpu" and x.dtype == torch.float32
-            and not torch.jit.is_tracing() and not torch.jit.is_scripting()
-            and not torch.is_autocast_enabled("cpu")):
+    """Whether the stack / encoder kernels can take `x`: as `eligible`, and also inside a
+    trace under `graph_kernels` (which built the library first)."""
+    if not _kernel_input(x):
         return False
-    if torch.compiler.is_compiling() or torch.compiler.is_exporting():
+    if _in_graph():
         return _graph_kernels and _library is not None
     return _load() is not None
-
-
-def _in_graph() -> bool:
-    return torch.compiler.is_compiling() or torch.compiler.is_exporting()
 
 
 def _run_stack(stack, tokens: Tensor, valid: Tensor, kind: str,
@@ -651,6 +659,10 @@ class _Encoder(ctypes.Structure):
             "fuse2_b")] + [
         ("points", ctypes.POINTER(_Branch)), ("trends", ctypes.POINTER(_Branch))]
 
+# the encoder's own integer settings (channels, trend, bins, experts, patches, patch length and
+# stride) and a stack's (`_stack_settings`: kind, mode, dim, heads, head dim, gate width, FFN
+# width, layers; scale and three epsilons)
+_ENCODER_INTS, _STACK_INTS, _STACK_FLOATS = 7, 8, 4
 # the encoder's own tensors, in `_Encoder`'s pointer order
 _ENCODER_TENSORS = ("embed1_w", "embed1_b", "embed2_w", "embed2_b", "dft", "parseval", "ac",
                     "gate_w", "gate_b", "mean_proj", "band_proj", "patch1_w", "patch1_b",
@@ -689,7 +701,7 @@ def encoder_eligible(net, feats: Tensor) -> bool:
     return fits
 
 
-def _encoder_inputs(net, device) -> tuple[list[Tensor | None], list[int], list[float]]:
+def _encoder_inputs(net) -> tuple[list[Tensor | None], list[int], list[float]]:
     """The encoder call's tensors (its own, `_ENCODER_TENSORS`, then the points and the trends
     branch's `_stack_tensors`), integer settings (channels, trend, bins, experts, patches,
     patch length and stride, the points branch's then the trends branch's settings) and float
@@ -736,19 +748,22 @@ def _encoder_call(feats: Tensor, valid: Tensor, tensors: list[Tensor | None], in
     if not valid.is_contiguous():
         valid = valid.contiguous()
     n, steps, features = feats.shape
-    channels, trend, bins, experts, patches, patch_len, stride = ints[:7]
+    channels, trend, bins, experts, patches, patch_len, stride = ints[:_ENCODER_INTS]
     own = len(_ENCODER_TENSORS)
-    per_stack = ints[7 + 7] * _BLOCK_FIELDS + 4  # the points branch's layers, its 17 fields each
+    # the points branch's settings, then the trend branch's (`_stack_settings`)
+    p_ints = ints[_ENCODER_INTS:_ENCODER_INTS + _STACK_INTS]
+    t_ints = ints[_ENCODER_INTS + _STACK_INTS:]
+    p_floats, t_floats = floats[1:1 + _STACK_FLOATS], floats[1 + _STACK_FLOATS:]
+    per_stack = p_ints[-1] * _BLOCK_FIELDS + 4  # its layers' `Block` fields, norm, pos, summary
     dummy = feats.new_empty(0, 1, channels)  # the branches read their tokens from the encoder
     points, keep_p, key_p = _stack_problem(dummy, valid[:0], None, tensors[own:own + per_stack],
-                                           ints[7:15], floats[1:5])
+                                           p_ints, p_floats)
     points.length = steps
     trends = keep_t = None
     key_t: tuple = ()
     if trend:
-        t_tensors = tensors[own + per_stack:]
-        trends, keep_t, key_t = _stack_problem(dummy, valid[:0], None, t_tensors, ints[15:23],
-                                               floats[5:9])
+        trends, keep_t, key_t = _stack_problem(dummy, valid[:0], None, tensors[own + per_stack:],
+                                               t_ints, t_floats)
         trends.length = patches
     addresses = [0 if t is None else t.data_ptr() for t in tensors[:own]]
     (embed1_w, embed1_b, embed2_w, embed2_b, dft, parseval, ac, gate_w, gate_b, mean_proj,
@@ -764,7 +779,7 @@ def _encoder_call(feats: Tensor, valid: Tensor, tensors: list[Tensor | None], in
                           _library.mfp_encoder_cache_floats(ctypes.byref(problem)))
     if _library.mfp_encode_agents(ctypes.byref(problem), out.data_ptr(),
                                   torch.get_num_threads(), cache.data_ptr(), cache.numel()):
-        raise MemoryError("the agent-encoder kernel could not allocate its buffers")
+        raise MemoryError("the agent-encoder kernel could not allocate its scratch buffers")
     del keep_p, keep_t
     return out
 
@@ -782,7 +797,7 @@ def encode_agents(net, feats: Tensor, steps_valid: Tensor) -> Tensor:
     """`net.encode_agents(feats, steps_valid)` of an MFPNet in one kernel call (an operator in a
     graph): feats [N, T_h, F] fp32, steps_valid [N, T_h] bool -> temporal nodes [N, D]. Call
     only where `encoder_eligible`."""
-    tensors, ints, floats = _encoder_inputs(net, feats.device)
+    tensors, ints, floats = _encoder_inputs(net)
     if _in_graph():
         return encode_agents_op(feats, steps_valid, tensors, ints, floats)
     return _encoder_call(feats, steps_valid, tensors, ints, floats)

@@ -41,31 +41,6 @@
 
 #include "kernel_vectors.h"
 
-static inline vf vmax(vf a, vf b) {
-    vi greater = a > b;
-    return (vf)(((vi)a & greater) | ((vi)b & ~greater));
-}
-
-/* the largest lane and the sum of the lanes, by halving (four shuffles, not 15 dependent
- * scalar steps) */
-#define HALVES(x, op)                                                                     \
-    x = op(x, __builtin_shuffle(x, (vi){8, 9, 10, 11, 12, 13, 14, 15, 0, 1, 2, 3, 4, 5, 6, 7})); \
-    x = op(x, __builtin_shuffle(x, (vi){4, 5, 6, 7, 0, 1, 2, 3, 12, 13, 14, 15, 8, 9, 10, 11})); \
-    x = op(x, __builtin_shuffle(x, (vi){2, 3, 0, 1, 6, 7, 4, 5, 10, 11, 8, 9, 14, 15, 12, 13})); \
-    x = op(x, __builtin_shuffle(x, (vi){1, 0, 3, 2, 5, 4, 7, 6, 9, 8, 11, 10, 13, 12, 15, 14}))
-
-static inline vf vadd(vf a, vf b) { return a + b; }
-
-static inline float lane_max(vf x) {
-    HALVES(x, vmax);
-    return x[0];
-}
-
-static inline float lane_sum(vf x) {
-    HALVES(x, vadd);
-    return x[0];
-}
-
 static inline int64_t whole(int64_t n) { return (n + LANES - 1) / LANES * LANES; }
 
 

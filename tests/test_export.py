@@ -201,13 +201,13 @@ def test_aoti_package_calls_the_kernels_and_matches_eager(kernel_package, scenes
 
 def test_the_portable_trace_has_standard_operators_only(kernel_package, scenes) -> None:
     """native_kernels=False (and ONNX, torch.export's .pt2) trace the composed operators; with
-    them the program holds one encoder call and the two stacks."""
+    them the program holds one call of the network's kernel."""
     kernel_net = kernel_package[0]
     example = collate_scenes(scenes[:2])
     assert not calls_native_kernels(trace_program(kernel_net, example))
     ops = [str(n.target) for n in trace_program(kernel_net, example, native_kernels=True).graph.nodes
            if n.op == "call_function" and str(n.target).startswith("mfp.")]
-    assert sorted(ops) == ["mfp.attention_stack.default"] * 2 + ["mfp.encode_agents.default"]
+    assert ops == ["mfp.trunk.default"]
 
 
 def test_a_kernel_package_without_the_library_is_refused_with_the_fix(kernel_package,

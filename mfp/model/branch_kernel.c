@@ -6,9 +6,11 @@
  *   - the social stack (spatial.py, SocialEncoder) and the mode-query stack (ModeQueryDecoder,
  *     cross-attention to the agent nodes), scene by scene (`kind`, below);
  *   - MFPNet.encode_agents (network.py): fill, embedding, MoE filter, both branches, the trend
- *     windows and the fusion MLP, agent by agent (`mfp_encode_agents`, at the end).
+ *     windows and the fusion MLP, agent by agent (`mfp_encode_agents`);
+ *   - MFPNet.forward: the encoder, the type embeddings, both spatial stacks, the head and the
+ *     constant-velocity anchor (`mfp_trunk_forward`, at the end).
  * Everything one agent or scene touches stays in cache between the steps; a batch-1 forward is
- * three calls of this file where it was ~170 tensor operators.
+ * one call of this file where it was ~220 tensor operators.
  *
  * What makes one pass per agent exact for a branch: its output is the summary token's state,
  * and every block masks the same keys (the unobserved steps). A masked step is never read as a
@@ -53,9 +55,11 @@
  * Weights are PyTorch's [out][in], contiguous; the kernel packs them. */
 typedef struct {
     const float *norm_q_w, *norm_q_b;
-    const float *proj_w, *proj_b;      /* [P][D], [P] */
+    const float *proj_w[4], *proj_b[4];  /* the projection's layers in column order (below),
+                                          * [rows][D] and [rows] each; a NULL bias is zero */
     const float *gate_w, *gate_b;      /* [H], [1] (selective) */
-    const float *mix;                  /* [2]: w_1, w_2 (weighted) */
+    const float *mix;                  /* [2]: the mix logits (weighted; w_1 = their softmax's
+                                        * first entry) */
     const float *out_w, *out_b;        /* [D][D], [D] */
     const float *norm_ff_w, *norm_ff_b;
     const float *up_w, *up_b;          /* [F][D], [F] */
@@ -63,11 +67,21 @@ typedef struct {
     const float *norm_kv_w, *norm_kv_b;  /* the context's LayerNorm (cross-attention) */
 } Block;
 
-/* A block's weights packed [in][out]: the projection [D][P], the output projection [D][D], the
- * feed-forward's [D][F] and [F][D]. */
+/* A block's weights packed [in][out]: the projection [D][P] (its layers side by side) and its
+ * bias [P], the output projection [D][D], the feed-forward's [D][F] and [F][D]. */
 typedef struct {
-    float *proj, *out, *up, *down;
+    float *proj, *proj_b, *out, *up, *down;
 } Packed;
+
+/* The rows of the projection's layers, in column order: [gate_q | q | k v | gate_k] (H, D,
+ * 2D, H rows) for the selective mode, [q | k v] for the others (0: no layer). */
+static void projection_rows(int32_t mode, int64_t dim, int64_t hidden, int64_t rows[4]) {
+    const int selective = mode == 0;
+    rows[0] = selective ? hidden : dim;
+    rows[1] = selective ? dim : 2 * dim;
+    rows[2] = selective ? 2 * dim : 0;
+    rows[3] = selective ? hidden : 0;
+}
 
 /* The branch, as native._Branch passes it: shapes, the mode, the projection's column layout,
  * the inputs (tokens [N][L][D] and their validity [N][L] with the given strides), the
@@ -245,6 +259,8 @@ static void attend(const Branch *B, const Block *K, const Scratch *S, const floa
             for (int64_t j = 0; j < hd; ++j) S->gate_t[j * kp + k] = src[B->g_col + j];
     }
     const vi lane = LANE_INDEX;
+    /* the weighted mode's w_1, softmax(mix logits)[0] */
+    const float w1 = B->mode == 1 ? 1.0f / (1.0f + expf(K->mix[1] - K->mix[0])) : 0.0f;
     for (int64_t a = first; a < n_q; ++a) {
         const float *row = q_src + a * pw;
         if (B->mode == 0) {  /* the pair gate of query a against every key */
@@ -310,7 +326,7 @@ static void attend(const Branch *B, const Block *K, const Scratch *S, const floa
                 if (B->mode == 0)
                     mixed = sparse + *(vf *)(S->gate + ch * LANES) * (dense - sparse);
                 else if (B->mode == 1)
-                    mixed = sparse + K->mix[0] * (dense - sparse);
+                    mixed = sparse + w1 * (dense - sparse);
                 else if (B->mode == 2)
                     mixed = sparse;
                 else
@@ -378,12 +394,12 @@ static void agent(const Branch *B, const Packed *W, const Scratch *S, int64_t i,
             const int64_t kc = B->k_col, pw = B->proj_width, nk = B->context_len;
             const int64_t ctx_rows = whole(nk, 4);
             layer_norm(S->ctx, S->cs, ctx_rows, D, K->norm_kv_w, K->norm_kv_b, B->eps_q);
-            gemm(S->s, D, rows, D, P->proj, pw, K->proj_b, kc, S->proj, pw, PLAIN);
-            gemm(S->cs, D, ctx_rows, D, P->proj + kc, pw, K->proj_b + kc, pw - kc,
+            gemm(S->s, D, rows, D, P->proj, pw, P->proj_b, kc, S->proj, pw, PLAIN);
+            gemm(S->cs, D, ctx_rows, D, P->proj + kc, pw, P->proj_b + kc, pw - kc,
                  S->cproj + kc, pw, PLAIN);
             attend(B, K, S, S->proj, n, 0, S->cproj, nk);
         } else if (!final) {
-            gemm(S->s, D, rows, D, P->proj, B->proj_width, K->proj_b, B->proj_width, S->proj,
+            gemm(S->s, D, rows, D, P->proj, B->proj_width, P->proj_b, B->proj_width, S->proj,
                  B->proj_width, PLAIN);
             attend(B, K, S, S->proj, n, 0, S->proj, n);
         }
@@ -397,9 +413,9 @@ static void agent(const Branch *B, const Packed *W, const Scratch *S, int64_t i,
         /* the last block: keys, values (and gate key halves) of every kept token, the query
          * side of the summary token only */
         const int64_t kc = B->k_col, pw = B->proj_width;
-        gemm(S->s, D, rows, D, P->proj + kc, pw, K->proj_b + kc, pw - kc, S->proj + kc, pw,
+        gemm(S->s, D, rows, D, P->proj + kc, pw, P->proj_b + kc, pw - kc, S->proj + kc, pw,
              PLAIN);
-        gemm(S->s + last * D, D, 1, D, P->proj, pw, K->proj_b, kc, S->proj + last * pw, pw,
+        gemm(S->s + last * D, D, 1, D, P->proj, pw, P->proj_b, kc, S->proj + last * pw, pw,
              PLAIN);
         attend(B, K, S, S->proj, n, last, S->proj, n);
         float *xs = S->x + last * D;
@@ -439,19 +455,24 @@ static void transpose16(const float *src, int64_t ld_src, float *dst, int64_t ld
     for (int i = 0; i < LANES; ++i) *(vf_unaligned *)(dst + i * ld_dst) = r[i];
 }
 
-/* dst[k][o] = w[o][k] for the 16 rows o0 .. o0 + 15 of w [out][in] (in a multiple of 16) */
-static void transpose_rows(const float *w, int64_t out, int64_t in, int64_t o0, float *dst) {
-    for (int64_t k = 0; k < in; k += LANES) transpose16(w + o0 * in + k, in, dst + k * out + o0, out);
+/* dst[k][o] = w[o][k] for the 16 rows o0 .. o0 + 15 of w [out][in] (in a multiple of 16),
+ * dst rows `ld` apart */
+static void transpose_rows(const float *w, int64_t in, int64_t ld, int64_t o0, float *dst) {
+    for (int64_t k = 0; k < in; k += LANES) transpose16(w + o0 * in + k, in, dst + k * ld + o0, ld);
 }
 
-/* One matrix to pack: dst[k][o] = src[o][k] for src [out][in] (PyTorch's Linear weight), or,
- * with `copy`, dst = src [out][in] with `pad` zero rows appended. */
+/* One matrix to pack: dst[k][o] = src[o][k] for src [out][in] (PyTorch's Linear weight; dst
+ * rows `ld` apart, 0: `out`), or, with `copy`, dst = src [out][in] with `pad` zero rows
+ * appended (a NULL src: zeros). */
 typedef struct {
     const float *src;
     int64_t out, in, pad;
     float *dst;
     int copy;
+    int64_t ld;
 } Pack;
+
+enum { PACKS_PER_BLOCK = 11 };  /* a block's packs: 4 projection layers, their 4 biases, 3 */
 
 /* The slices of a pack the threads share: 16 output rows each where both sides are whole
  * vectors, else the whole matrix at once (small ones: the embedding's first layer). */
@@ -460,14 +481,18 @@ static int64_t pack_slices(const Pack *p) {
 }
 
 static void pack_slice(const Pack *p, int64_t slice) {
+    const int64_t ld = p->ld != 0 ? p->ld : p->out;
     if (p->copy) {
-        memcpy(p->dst, p->src, sizeof(float) * (size_t)(p->out * p->in));
+        if (p->src != NULL)
+            memcpy(p->dst, p->src, sizeof(float) * (size_t)(p->out * p->in));
+        else
+            memset(p->dst, 0, sizeof(float) * (size_t)(p->out * p->in));
         memset(p->dst + p->out * p->in, 0, sizeof(float) * (size_t)(p->pad * p->in));
     } else if (pack_slices(p) > 1) {
-        transpose_rows(p->src, p->out, p->in, slice * LANES, p->dst);
+        transpose_rows(p->src, p->in, ld, slice * LANES, p->dst);
     } else {
         for (int64_t o = 0; o < p->out; ++o)
-            for (int64_t k = 0; k < p->in; ++k) p->dst[k * p->out + o] = p->src[o * p->in + k];
+            for (int64_t k = 0; k < p->in; ++k) p->dst[k * ld + o] = p->src[o * p->in + k];
     }
 }
 
@@ -496,10 +521,10 @@ enum { HEADER_FLOATS = 64 };
 static uint64_t pack_signature(const Pack *packs, int64_t n) {
     uint64_t h = 0x243f6a8885a308d3ull;
     for (int64_t j = 0; j < n; ++j) {
-        const uint64_t fields[5] = {(uint64_t)(uintptr_t)packs[j].src, (uint64_t)packs[j].out,
+        const uint64_t fields[6] = {(uint64_t)(uintptr_t)packs[j].src, (uint64_t)packs[j].out,
                                     (uint64_t)packs[j].in, (uint64_t)packs[j].pad,
-                                    (uint64_t)packs[j].copy};
-        for (int f = 0; f < 5; ++f) h = (h ^ fields[f]) * 0x100000001b3ull + (h >> 29);
+                                    (uint64_t)packs[j].copy, (uint64_t)packs[j].ld};
+        for (int f = 0; f < 6; ++f) h = (h ^ fields[f]) * 0x100000001b3ull + (h >> 29);
     }
     return h;
 }
@@ -510,7 +535,7 @@ static uint64_t pack_hash(const Pack *p, int64_t j) {
     typedef uint32_t vu_load __attribute__((vector_size(4 * LANES), aligned(4)));
     vu a[4] = {{0}}, b[4] = {{0}};
     const uint32_t *w = (const uint32_t *)p->src;
-    const int64_t count = p->out * p->in;
+    const int64_t count = p->src != NULL ? p->out * p->in : 0;
     int64_t i = 0;
     for (; i + 4 * LANES <= count; i += 4 * LANES)
         for (int u = 0; u < 4; ++u) {
@@ -579,22 +604,27 @@ static void cache_store(float *cache, const uint64_t key[2]) {
  * their packs to `packs` (NULL: only counts) and returns the floats they take. */
 static int64_t branch_packs(const Branch *B, float *at, Packed *W, Pack *packs, int64_t *n) {
     const int64_t D = B->dim, F = B->ffn, pw = B->proj_width;
-    const int64_t sizes[4] = {whole(D * pw, LANES), whole(D * D, LANES), whole(D * F, LANES),
-                              whole(D * F, LANES)};
-    int64_t used = 0;
+    const int64_t sizes[5] = {whole(D * pw, LANES), whole(pw, LANES), whole(D * D, LANES),
+                              whole(D * F, LANES), whole(D * F, LANES)};
+    int64_t rows[4], used = 0;
+    projection_rows(B->mode, D, B->gate_hidden, rows);
     for (int64_t l = 0; l < B->layers; ++l) {
         const Block *K = B->blocks + l;
-        float *dst[4];
-        for (int m = 0; m < 4; ++m) {
+        float *dst[5];
+        for (int m = 0; m < 5; ++m) {
             dst[m] = at != NULL ? at + used : NULL;
             used += sizes[m];
         }
         if (packs == NULL) continue;
-        W[l] = (Packed){dst[0], dst[1], dst[2], dst[3]};
-        packs[(*n)++] = (Pack){K->proj_w, pw, D, 0, dst[0], 0};
-        packs[(*n)++] = (Pack){K->out_w, D, D, 0, dst[1], 0};
-        packs[(*n)++] = (Pack){K->up_w, F, D, 0, dst[2], 0};
-        packs[(*n)++] = (Pack){K->down_w, D, F, 0, dst[3], 0};
+        W[l] = (Packed){dst[0], dst[1], dst[2], dst[3], dst[4]};
+        /* the projection's layers side by side in [D][P], their biases in [P] */
+        for (int64_t j = 0, col = 0; j < 4 && rows[j] > 0; col += rows[j++]) {
+            packs[(*n)++] = (Pack){K->proj_w[j], rows[j], D, 0, dst[0] + col, 0, pw};
+            packs[(*n)++] = (Pack){K->proj_b[j], 1, rows[j], 0, dst[1] + col, 1, 0};
+        }
+        packs[(*n)++] = (Pack){K->out_w, D, D, 0, dst[2], 0, 0};
+        packs[(*n)++] = (Pack){K->up_w, F, D, 0, dst[3], 0, 0};
+        packs[(*n)++] = (Pack){K->down_w, D, F, 0, dst[4], 0, 0};
     }
     return used;
 }
@@ -611,7 +641,7 @@ int mfp_temporal_branch_forward(const Branch *B, float *out, int threads, float 
                                 int64_t capacity) {
     float *packed = packed_buffer(cache, capacity, branch_packs(B, NULL, NULL, NULL, NULL));
     Packed *W = malloc(sizeof(Packed) * (size_t)B->layers);
-    Pack *packs = malloc(sizeof(Pack) * (size_t)(4 * B->layers));
+    Pack *packs = malloc(sizeof(Pack) * (size_t)(PACKS_PER_BLOCK * B->layers));
     int64_t n_packs = 0;
     if (packed == NULL || W == NULL || packs == NULL) {
         free(W);
@@ -705,15 +735,16 @@ static int64_t encoder_packs(const Encoder *E, float *at, EncoderPacked *P, Pack
     if (packs == NULL) return used;
     *P = (EncoderPacked){dst[0], dst[1], dst[2], dst[3], dst[4], dst[5], dst[6], dst[7]};
     memset(P->zeros, 0, sizeof(float) * (size_t)sizes[7]);
-    packs[(*n)++] = (Pack){E->embed1_w, C, F, 0, P->embed1, 0};
-    packs[(*n)++] = (Pack){E->embed2_w, C, C, 0, P->embed2, 0};
-    if (E->dft != NULL) packs[(*n)++] = (Pack){E->dft, 2 * E->bins, T, rows_dft - 2 * E->bins, P->dft, 1};
+    packs[(*n)++] = (Pack){E->embed1_w, C, F, 0, P->embed1, 0, 0};
+    packs[(*n)++] = (Pack){E->embed2_w, C, C, 0, P->embed2, 0, 0};
+    if (E->dft != NULL)
+        packs[(*n)++] = (Pack){E->dft, 2 * E->bins, T, rows_dft - 2 * E->bins, P->dft, 1, 0};
     if (E->trend) {
-        packs[(*n)++] = (Pack){E->patch1_w, D, PC, 0, P->patch1, 0};
-        packs[(*n)++] = (Pack){E->patch2_w, D, D, 0, P->patch2, 0};
+        packs[(*n)++] = (Pack){E->patch1_w, D, PC, 0, P->patch1, 0, 0};
+        packs[(*n)++] = (Pack){E->patch2_w, D, D, 0, P->patch2, 0, 0};
     }
-    packs[(*n)++] = (Pack){E->fuse1_w, D, Z, 0, P->fuse1, 0};
-    packs[(*n)++] = (Pack){E->fuse2_w, D, D, 0, P->fuse2, 0};
+    packs[(*n)++] = (Pack){E->fuse1_w, D, Z, 0, P->fuse1, 0, 0};
+    packs[(*n)++] = (Pack){E->fuse2_w, D, D, 0, P->fuse2, 0, 0};
     return used;
 }
 
@@ -834,7 +865,7 @@ int mfp_encode_agents(const Encoder *E, float *out, int threads, float *cache,
     const int64_t size_e = encoder_packs(E, NULL, NULL, NULL, NULL);
     float *packed = packed_buffer(cache, capacity, size_p + size_t_ + size_e);
     Packed *W = malloc(sizeof(Packed) * (size_t)layers);
-    Pack *packs = malloc(sizeof(Pack) * (size_t)(4 * layers + 8));
+    Pack *packs = malloc(sizeof(Pack) * (size_t)(PACKS_PER_BLOCK * layers + 8));
     if (packed == NULL || W == NULL || packs == NULL) {
         free(W);
         free(packs);
@@ -869,6 +900,304 @@ int mfp_encode_agents(const Encoder *E, float *out, int threads, float *cache,
         free(bx);
     }
     if (!valid) cache_store(cache, key);
+    free(W);
+    free(packs);
+    return failed;
+}
+
+/* ---- the whole network: MFPNet.forward in one call ---------------------------------------
+ *
+ * Per batch (mfp/model/network.py, spatial.py, decoder.py), after the encoder above:
+ *     nodes = encode_agents(...) + type_embed[agent_type]; nodes[b][0] += target_embed
+ *     states = the social stack on (nodes, agent_mask)                          [B][A][D]
+ *     q = queries + states[b][0]; E_a = the mode-query stack on (q, states)     [B][K][D]
+ *     traj, vel, logits = the head's three MLPs (Linear -> ReLU -> Linear) of E_a
+ *     traj += the shared offset MLP of states[b][0] (where the network has one)
+ *     with the constant-velocity anchor v (the target's mean velocity feature over its last
+ *     cv_window observed steps): traj, vel *= |v| + floor (where offsets are per m/s);
+ *     traj += horizon v; vel += v
+ * The head's first layers run as GEMMs on the packed weights; the second layers (widths 2 T_f
+ * and 1, not whole vectors) as one dot product per output over PyTorch's own [out][in] rows. */
+
+/* The network's weights and settings (native._TrunkPlan builds it once per set of weights;
+ * a call never writes it, so concurrent calls can share it). */
+typedef struct {
+    const Encoder *encoder;            /* its batch fields (count, steps, hist, ...) unused */
+    const Branch *social, *modes;      /* counts, lengths and context: set by the call */
+    int64_t scenes, agents;            /* (set by the call) */
+    int64_t num_modes, t_f, types;
+    const int64_t *agent_type;         /* (set by the call) [B][A] */
+    const uint8_t *agent_mask;         /* (set by the call) [B][A] */
+    const float *hist;                 /* (set by the call) [B][A][T][F] as given */
+    const uint8_t *hist_mask;          /* (set by the call) [B][A][T] */
+    const float *type_embed, *target_embed, *queries, *horizon;  /* [types][D], [D], [K][D], [T_f] */
+    const float *head1_w[3], *head1_b[3];  /* traj, vel, score first layers: [D][D], [D] */
+    const float *head2_w[3], *head2_b[3];  /* second layers: [2 T_f][D] twice, [1][D] */
+    const float *offset1_w, *offset1_b, *offset2_w, *offset2_b;  /* NULL: no shared offset */
+    int64_t cv_window;                 /* 0: no constant-velocity anchor */
+    int32_t speed_scaled;              /* offsets per m/s of the anchor's speed plus ... */
+    float speed_floor;                 /* ... this floor */
+} Trunk;
+
+/* One call's batch: B scenes of A agents, T steps of F features. `feats` is what the
+ * embedding reads, `hist` the raw history the anchor's velocity comes from (the same tensor
+ * without input scaling); all contiguous. */
+typedef struct {
+    int64_t scenes, agents, steps, features;
+    const float *feats, *hist;
+    const uint8_t *hist_mask, *agent_mask;
+    const int64_t *agent_type;
+} TrunkBatch;
+
+/* The call's own copies of the network's structures with the batch's fields set. */
+typedef struct {
+    Trunk trunk;
+    Encoder encoder;
+    Branch points;
+} TrunkCall;
+
+static void trunk_call(const Trunk *net, const TrunkBatch *in, TrunkCall *call) {
+    call->points = *net->encoder->points;
+    call->points.length = in->steps;
+    call->encoder = *net->encoder;
+    Encoder *E = &call->encoder;
+    E->points = &call->points;
+    E->count = in->scenes * in->agents;
+    E->steps = in->steps;
+    E->features = in->features;
+    E->hist = in->feats;
+    E->h_batch = in->steps * in->features;
+    E->h_row = in->features;
+    E->valid = in->hist_mask;
+    E->v_batch = in->steps;
+    call->trunk = *net;
+    Trunk *T = &call->trunk;
+    T->encoder = E;
+    T->scenes = in->scenes;
+    T->agents = in->agents;
+    T->agent_type = in->agent_type;
+    T->agent_mask = in->agent_mask;
+    T->hist = in->hist;
+    T->hist_mask = in->hist_mask;
+}
+
+/* y[o] = b[o] + sum_c x[c] w[o][c] for o < outs (w PyTorch's [out][in], in a multiple of 16) */
+static void row_dots(const float *x, const float *w, const float *b, int64_t outs, int64_t in,
+                     float *y) {
+    for (int64_t o = 0; o < outs; ++o) {
+        const float *row = w + o * in;
+        vf acc = {0};
+        for (int64_t c = 0; c < in; c += LANES)
+            acc += *(const vf_unaligned *)(x + c) * *(const vf_unaligned *)(row + c);
+        y[o] = b[o] + lane_sum(acc);
+    }
+}
+
+/* The head's (and the shared offset's) first layers packed [D][D]: traj, vel, score, offset. */
+static int64_t head_packs(const Trunk *T, int64_t D, float *at, float **dst, Pack *packs,
+                          int64_t *n) {
+    const int64_t size = whole(D * D, LANES), count = T->offset1_w != NULL ? 4 : 3;
+    if (packs == NULL) return count * size;
+    for (int64_t j = 0; j < count; ++j) {
+        dst[j] = at + j * size;
+        packs[(*n)++] = (Pack){j < 3 ? T->head1_w[j] : T->offset1_w, D, D, 0, dst[j], 0, 0};
+    }
+    return count * size;
+}
+
+/* One scene's decoder: E_a [K][D] (rows padded to 4, zero) -> its traj, vel [K][T_f][2] and
+ * logits [K], then the shared offset and the anchor. `hidden` [3][Kp][D], `offset` [D + 2 T_f]
+ * scratch; `state0` the target's social state. */
+static void decode_scene(const Trunk *T, float *const *head_w, const float *ea, int64_t kp,
+                         int64_t D, const float *state0, float *hidden, float *offset,
+                         int64_t b, float *traj, float *vel, float *logits) {
+    const int64_t K = T->num_modes, W = 2 * T->t_f, rows = K == 1 ? 1 : kp;
+    float *outs[3] = {traj + b * K * W, vel + b * K * W, logits + b * K};
+    const int64_t widths[3] = {W, W, 1};
+    for (int j = 0; j < 3; ++j) {
+        float *h = hidden + j * kp * D;
+        gemm(ea, D, rows, D, head_w[j], D, T->head1_b[j], D, h, D, RELU);
+        for (int64_t k = 0; k < K; ++k)
+            row_dots(h + k * D, T->head2_w[j], T->head2_b[j], widths[j], D,
+                     outs[j] + k * widths[j]);
+    }
+    float *tr = outs[0], *ve = outs[1];
+    if (T->offset1_w != NULL) {  /* one offset for every mode, from the target's state */
+        float *h = offset, *off = offset + D;
+        gemm(state0, D, 1, D, head_w[3], D, T->offset1_b, D, h, D, RELU);
+        row_dots(h, T->offset2_w, T->offset2_b, W, D, off);
+        for (int64_t k = 0; k < K; ++k)
+            for (int64_t o = 0; o < W; ++o) tr[k * W + o] += off[o];
+    }
+    if (T->cv_window <= 0) return;
+    /* recent_velocity (baselines.py): the target's velocity feature over its last w steps */
+    const Encoder *E = T->encoder;
+    const int64_t steps = E->steps, F = E->features;
+    const int64_t w = T->cv_window < steps ? T->cv_window : steps;
+    const float *h0 = T->hist + b * T->agents * steps * F;
+    const uint8_t *m0 = T->hist_mask + b * T->agents * steps;
+    float vx = 0.0f, vy = 0.0f, seen = 0.0f;
+    for (int64_t t = steps - w; t < steps; ++t) {
+        const float m = m0[t] ? 1.0f : 0.0f;
+        vx += h0[t * F + 2] * m;
+        vy += h0[t * F + 3] * m;
+        seen += m;
+    }
+    seen = seen > 1.0f ? seen : 1.0f;
+    vx /= seen;
+    vy /= seen;
+    if (T->speed_scaled) {
+        const float speed = sqrtf(vx * vx + vy * vy) + T->speed_floor;
+        for (int64_t o = 0; o < K * W; ++o) {
+            tr[o] *= speed;
+            ve[o] *= speed;
+        }
+    }
+    for (int64_t k = 0; k < K; ++k)
+        for (int64_t t = 0; t < T->t_f; ++t) {
+            const int64_t o = k * W + 2 * t;
+            tr[o] += T->horizon[t] * vx;
+            tr[o + 1] += T->horizon[t] * vy;
+            ve[o] += vx;
+            ve[o + 1] += vy;
+        }
+}
+
+/* The branches the call runs, their shapes set for this batch. */
+static void trunk_branches(const Trunk *T, Branch *social, Branch *modes, float *states) {
+    const int64_t D = T->encoder->points->dim;
+    *social = *T->social;
+    social->count = T->scenes;
+    social->length = T->agents;
+    social->context = NULL;
+    social->context_len = 0;
+    *modes = *T->modes;
+    modes->count = T->scenes;
+    modes->length = T->num_modes;
+    modes->context = states;
+    modes->c_batch = T->agents * D;
+    modes->c_row = D;
+    modes->context_len = T->agents;
+}
+
+/* Floats of the caller's cache for a trunk call on this batch's T and F (every packed weight
+ * and the header). */
+int64_t mfp_trunk_cache_floats(const Trunk *net, const TrunkBatch *in) {
+    TrunkCall call;
+    trunk_call(net, in, &call);
+    const Trunk *T = &call.trunk;
+    Branch social, modes;
+    trunk_branches(T, &social, &modes, NULL);
+    const int64_t D = T->encoder->points->dim;
+    return mfp_encoder_cache_floats(T->encoder) + branch_packs(&social, NULL, NULL, NULL, NULL)
+           + branch_packs(&modes, NULL, NULL, NULL, NULL)
+           + head_packs(T, D, NULL, NULL, NULL, NULL);
+}
+
+/* MFPNet.forward for the batch: traj, vel [B][K][T_f][2] and logits [B][K] into the outputs;
+ * `cache` [capacity] the caller's packed-weight cache, at least mfp_trunk_cache_floats.
+ * 1 if a buffer could not be had or the cache is too small, 2 if an agent type is outside
+ * [0, types). */
+int mfp_trunk_forward(const Trunk *net, const TrunkBatch *in, float *traj, float *vel,
+                      float *logits, int threads, float *cache, int64_t capacity) {
+    TrunkCall call;
+    trunk_call(net, in, &call);
+    const Trunk *T = &call.trunk;
+    const Encoder *E = T->encoder;
+    const Branch *Bp = E->points, *Bt = E->trends;
+    const int64_t D = Bp->dim, A = T->agents, K = T->num_modes, n = T->scenes * A;
+    for (int64_t i = 0; i < n; ++i)
+        if (T->agent_type[i] < 0 || T->agent_type[i] >= T->types) return 2;
+    float *nodes = aligned_alloc(4 * LANES, sizeof(float) * (size_t)whole(2 * n * D, LANES));
+    Branch social, modes;
+    trunk_branches(T, &social, &modes, nodes != NULL ? nodes + n * D : NULL);
+    float *states = (float *)modes.context;
+    const int64_t sizes[6] = {branch_packs(Bp, NULL, NULL, NULL, NULL),
+                              Bt != NULL ? branch_packs(Bt, NULL, NULL, NULL, NULL) : 0,
+                              encoder_packs(E, NULL, NULL, NULL, NULL),
+                              branch_packs(&social, NULL, NULL, NULL, NULL),
+                              branch_packs(&modes, NULL, NULL, NULL, NULL),
+                              head_packs(T, D, NULL, NULL, NULL, NULL)};
+    int64_t total = 0, offsets[6];
+    for (int m = 0; m < 6; ++m) {
+        offsets[m] = total;
+        total += sizes[m];
+    }
+    float *packed = packed_buffer(cache, capacity, total);
+    const int64_t layers = Bp->layers + (Bt != NULL ? Bt->layers : 0) + social.layers
+                           + modes.layers;
+    Packed *W = malloc(sizeof(Packed) * (size_t)layers);
+    Pack *packs = malloc(sizeof(Pack) * (size_t)(PACKS_PER_BLOCK * layers + 12));
+    if (nodes == NULL || packed == NULL || W == NULL || packs == NULL) {
+        free(nodes);
+        free(W);
+        free(packs);
+        return 1;
+    }
+    Packed *Wp = W, *Wt = W + Bp->layers, *Ws = Wt + (Bt != NULL ? Bt->layers : 0);
+    Packed *Wm = Ws + social.layers;
+    int64_t n_packs = 0;
+    EncoderPacked P;
+    float *head_w[4] = {NULL, NULL, NULL, NULL};
+    branch_packs(Bp, packed + offsets[0], Wp, packs, &n_packs);
+    if (Bt != NULL) branch_packs(Bt, packed + offsets[1], Wt, packs, &n_packs);
+    encoder_packs(E, packed + offsets[2], &P, packs, &n_packs);
+    branch_packs(&social, packed + offsets[3], Ws, packs, &n_packs);
+    branch_packs(&modes, packed + offsets[4], Wm, packs, &n_packs);
+    head_packs(T, D, packed + offsets[5], head_w, packs, &n_packs);
+    uint64_t key[2] = {0, 0};
+    int failed = 0, valid = 0;
+    const int64_t kp = whole(K, 4), W2 = 2 * T->t_f;
+#pragma omp parallel num_threads(threads) reduction(| : failed)
+    {
+        pack_or_reuse(cache, packs, n_packs, key, &valid);
+        Scratch Sp, St, Ss, Sm;
+        EncoderScratch X;
+        float *bp = scratch(Bp, &Sp), *bt = Bt != NULL ? scratch(Bt, &St) : NULL;
+        float *bs = scratch(&social, &Ss), *bm = scratch(&modes, &Sm);
+        uint8_t *bx = encoder_scratch(E, &X);
+        /* per thread: the mode queries, E_a (rows padded, zero), the head's hidden layers and
+         * the shared offset's */
+        float *dec = calloc((size_t)((2 + 3) * kp * D + D + W2 + 16), sizeof(float));
+        const int ready = bp != NULL && bx != NULL && (Bt == NULL || bt != NULL) && bs != NULL
+                          && bm != NULL && dec != NULL;
+        if (!ready) failed = 1;  /* its share of every loop is skipped; the call fails */
+#pragma omp for schedule(static)
+        for (int64_t i = 0; i < n; ++i) {
+            if (!ready) continue;
+            float *node = nodes + i * D;
+            encode_agent(E, &P, Wp, Wt, &Sp, &St, &X, i, node);
+            const float *type = T->type_embed + T->agent_type[i] * D;
+            for (int64_t c = 0; c < D; ++c) node[c] += type[c];
+            if (i % A == 0)
+                for (int64_t c = 0; c < D; ++c) node[c] += T->target_embed[c];
+        }
+#pragma omp for schedule(static)
+        for (int64_t b = 0; b < T->scenes; ++b) {
+            if (!ready) continue;
+            agent(&social, Ws, &Ss, b, nodes + b * A * D, D, T->agent_mask + b * A, 1,
+                  states + b * A * D);
+        }
+#pragma omp for schedule(static)
+        for (int64_t b = 0; b < T->scenes; ++b) {
+            if (!ready) continue;
+            float *q = dec, *ea = dec + kp * D, *hidden = dec + 2 * kp * D;
+            const float *state0 = states + b * A * D;
+            for (int64_t k = 0; k < K; ++k)
+                for (int64_t c = 0; c < D; ++c) q[k * D + c] = T->queries[k * D + c] + state0[c];
+            agent(&modes, Wm, &Sm, b, q, D, T->agent_mask + b * A, 1, ea);
+            decode_scene(T, head_w, ea, kp, D, state0, hidden, hidden + 3 * kp * D, b, traj, vel,
+                         logits);
+        }
+        free(bp);
+        free(bt);
+        free(bs);
+        free(bm);
+        free(bx);
+        free(dec);
+    }
+    if (!valid) cache_store(cache, key);
+    free(nodes);
     free(W);
     free(packs);
     return failed;

@@ -1,13 +1,18 @@
 """mfp's fused CPU kernels, compiled on first use and called through ctypes, one library:
-- eager CPU inference of the whole network in three calls (`branch_kernel.c`):
-  `encode_agents` (MFPNet.encode_agents: fill, embedding, MoE filter, both temporal branches,
-  trend windows, fusion), `social_stack` (SocialEncoder) and `mode_stack` (ModeQueryDecoder);
-  `temporal_branch` runs one TemporalBranch alone. Each is the same function as the modules'
-  composed operators (tests/model/test_branch_kernel.py compares them for every attention mode
-  and mask) and runs where `stack_eligible` / `encoder_eligible` hold: eager CPU fp32, no
-  autograd, eval mode, widths in whole 16-lane vectors; everywhere else the modules' own ops
-  run. The weights are read from the modules on every call, so weight averaging, checkpoint
-  loads and replaced parameters are always seen;
+- eager CPU inference of the whole network in one call (`branch_kernel.c`): `trunk`
+  (MFPNet.forward: the per-agent encoder, the social stack, the mode queries, the head, the
+  shared offset and the constant-velocity anchor). Its parts are calls of their own for the
+  modules run alone: `encode_agents` (MFPNet.encode_agents: fill, embedding, MoE filter, both
+  temporal branches, trend windows, fusion), `social_stack` (SocialEncoder), `mode_stack`
+  (ModeQueryDecoder) and `temporal_branch` (one TemporalBranch). Each is the same function as
+  the modules' composed operators (tests/model/test_branch_kernel.py and test_trunk_kernel.py
+  compare them for every attention mode, mask and network option) and runs where
+  `trunk_eligible` / `stack_eligible` / `encoder_eligible` hold: eager CPU fp32, no autograd,
+  eval mode, widths in whole 16-lane vectors; everywhere else the modules' own ops run. The
+  weights are read where the modules hold them on every call: the network call keeps its
+  structures (a `_TrunkPlan`) while no parameter or buffer has moved, and the kernel rehashes
+  the contents of what it packs, so weight averaging, checkpoint loads and replaced parameters
+  are always seen;
 - selective attention's score map (`selective_kernel.c`, this module's `score_map`), which the
   composed path calls in training too, and the hashed-mask dropout (`dropout_kernel.c`, called
   by `mfp.model.dropout`).
@@ -53,7 +58,9 @@ import platform
 import shutil
 import subprocess
 import tempfile
+import threading
 import time
+import weakref
 from pathlib import Path
 from typing import NamedTuple
 
@@ -151,6 +158,12 @@ def _load() -> ctypes.CDLL | None:
         lib.mfp_stack_cache_floats.argtypes = [ctypes.POINTER(_Branch)]
         lib.mfp_encoder_cache_floats.argtypes = [ctypes.POINTER(_Encoder)]
         lib.mfp_stack_cache_floats.restype = i64
+        lib.mfp_trunk_forward.argtypes = [ctypes.POINTER(_Trunk), ctypes.POINTER(_TrunkBatch),
+                                          ptr, ptr, ptr, cint, ptr, i64]
+        lib.mfp_trunk_cache_floats.argtypes = [ctypes.POINTER(_Trunk),
+                                               ctypes.POINTER(_TrunkBatch)]
+        lib.mfp_trunk_cache_floats.restype = i64
+        lib.mfp_trunk_forward.restype = cint
         lib.mfp_encoder_cache_floats.restype = i64
         for fn in (lib.mfp_selective_attention_forward, lib.mfp_selective_attention_backward,
                    lib.mfp_dropout, lib.mfp_gelu_dropout, lib.mfp_gelu_dropout_backward,
@@ -365,7 +378,8 @@ class _BranchBlock(ctypes.Structure):
     parameters, weights as PyTorch stores them ([out, in], contiguous)."""
 
     _fields_ = [(name, ctypes.c_void_p) for name in (
-        "norm_q_w", "norm_q_b", "proj_w", "proj_b", "gate_w", "gate_b", "mix", "out_w", "out_b",
+        "norm_q_w", "norm_q_b", *(f"proj_w{j}" for j in range(4)),
+        *(f"proj_b{j}" for j in range(4)), "gate_w", "gate_b", "mix", "out_w", "out_b",
         "norm_ff_w", "norm_ff_b", "up_w", "up_b", "down_w", "down_b", "norm_kv_w", "norm_kv_b")]
 
 
@@ -435,30 +449,31 @@ def _places(stack) -> list:
         for block in stack.blocks:
             attn = block.attn
             up, _, _, down = block.ffn
-            listed.append((places(block.norm_q), attn,
-                           places(attn.gate_out if attn.mode == "selective" else None),
-                           places(attn.out, block.norm_ff, up, down, block.norm_kv)))
+            # the projection's layers in the kernel's column order (`_stack_tensors`), up to 4
+            proj = [*attn.self_proj.layers, *[None] * (4 - len(attn.self_proj.layers))]
+            listed.append(places(block.norm_q) + [(m, "weight") for m in proj]
+                          + [(m, "bias") for m in proj]
+                          + places(attn.gate_out if attn.mode == "selective" else None)
+                          + [(attn if attn.mode == "weighted" else None, "mix_logits")]
+                          + places(attn.out, block.norm_ff, up, down, block.norm_kv))
         stack.__dict__["_native_params"] = listed
     return listed
 
 
 def _stack_tensors(stack) -> list[Tensor | None]:
-    """What a stack call reads, in the kernel's order: per block its `Block` fields (17, None
+    """What a stack call reads, in the kernel's order: per block its `Block` fields (23, None
     for the fields the block has not), then the closing norm's weight and bias and a temporal
-    branch's position embeddings and summary token (None for the spatial stacks). The
-    projection comes from `PackedLinear.packed()` (a fresh stack where the layers no longer
-    share storage) and the weighted mode's mix from its logits, so under a trace both are ops
-    of the graph."""
+    branch's position embeddings and summary token (None for the spatial stacks). Every one is
+    a parameter as its module holds it: the projection's layers are passed one by one (the
+    kernel packs them side by side) and the weighted mode's mix as its logits (the kernel
+    takes their softmax), so a graph passes its constants and computes nothing for the call."""
     def param(place) -> Tensor | None:
         module, name = place
         return None if module is None else module._parameters[name]
 
     tensors: list[Tensor | None] = []
-    for norm_q, attn, gate, rest in _places(stack):
-        proj_w, proj_b = attn.self_proj.packed()
-        mix = attn.mix_logits.softmax(dim=0) if attn.mode == "weighted" else None
-        tensors += [*map(param, norm_q), proj_w, proj_b, *map(param, gate), mix,
-                    *map(param, rest)]
+    for block in _places(stack):
+        tensors += map(param, block)
     norm = stack.norm._parameters
     branch = "summary" in stack._parameters
     tensors += [norm["weight"], norm["bias"],
@@ -738,22 +753,19 @@ def _encoder_inputs(net) -> tuple[list[Tensor | None], list[int], list[float]]:
     return tensors, ints, floats
 
 
-def _encoder_call(feats: Tensor, valid: Tensor, tensors: list[Tensor | None], ints: list[int],
-                  floats: list[float]) -> Tensor:
-    """One call of mfp_encode_agents: every agent's temporal node [N, D]."""
-    _require_library()
-    if feats.stride(2) != 1:
-        feats = feats.contiguous()
-    valid = valid.to(torch.bool)
-    if not valid.is_contiguous():
-        valid = valid.contiguous()
+def _encoder_problem(feats: Tensor, valid: Tensor, tensors: list[Tensor | None],
+                     ints: list[int], floats: list[float]) -> tuple[_Encoder, list, tuple]:
+    """The kernel's `Encoder` for `feats` [N, T_h, F] (unit stride along F) and `valid`
+    [N, T_h] bool (contiguous), what it points to (keep it alive through the call) and the
+    cache key of its weights."""
     n, steps, features = feats.shape
     channels, trend, bins, experts, patches, patch_len, stride = ints[:_ENCODER_INTS]
     own = len(_ENCODER_TENSORS)
     # the points branch's settings, then the trend branch's (`_stack_settings`)
     p_ints = ints[_ENCODER_INTS:_ENCODER_INTS + _STACK_INTS]
-    t_ints = ints[_ENCODER_INTS + _STACK_INTS:]
-    p_floats, t_floats = floats[1:1 + _STACK_FLOATS], floats[1 + _STACK_FLOATS:]
+    t_ints = ints[_ENCODER_INTS + _STACK_INTS:_ENCODER_INTS + (1 + trend) * _STACK_INTS]
+    p_floats = floats[1:1 + _STACK_FLOATS]
+    t_floats = floats[1 + _STACK_FLOATS:1 + (1 + trend) * _STACK_FLOATS]
     per_stack = p_ints[-1] * _BLOCK_FIELDS + 4  # its layers' `Block` fields, norm, pos, summary
     dummy = feats.new_empty(0, 1, channels)  # the branches read their tokens from the encoder
     points, keep_p, key_p = _stack_problem(dummy, valid[:0], None, tensors[own:own + per_stack],
@@ -762,8 +774,10 @@ def _encoder_call(feats: Tensor, valid: Tensor, tensors: list[Tensor | None], in
     trends = keep_t = None
     key_t: tuple = ()
     if trend:
-        trends, keep_t, key_t = _stack_problem(dummy, valid[:0], None, tensors[own + per_stack:],
-                                               t_ints, t_floats)
+        t_per_stack = t_ints[-1] * _BLOCK_FIELDS + 4
+        trends, keep_t, key_t = _stack_problem(
+            dummy, valid[:0], None, tensors[own + per_stack:own + per_stack + t_per_stack],
+            t_ints, t_floats)
         trends.length = patches
     addresses = [0 if t is None else t.data_ptr() for t in tensors[:own]]
     (embed1_w, embed1_b, embed2_w, embed2_b, dft, parseval, ac, gate_w, gate_b, mean_proj,
@@ -774,13 +788,25 @@ def _encoder_call(feats: Tensor, valid: Tensor, tensors: list[Tensor | None], in
         embed1_w, embed1_b, embed2_w, embed2_b, dft, parseval, ac, floats[0], gate_w, gate_b,
         mean_proj, band_proj, stride, *mlps,
         ctypes.pointer(points), ctypes.pointer(trends) if trends is not None else None)
-    out = feats.new_empty(n, channels)
-    cache = _packed_cache(("encoder", *addresses, *key_p, *key_t),
-                          _library.mfp_encoder_cache_floats(ctypes.byref(problem)))
+    return problem, [points, trends, keep_p, keep_t], ("encoder", *addresses, *key_p, *key_t)
+
+
+def _encoder_call(feats: Tensor, valid: Tensor, tensors: list[Tensor | None], ints: list[int],
+                  floats: list[float]) -> Tensor:
+    """One call of mfp_encode_agents: every agent's temporal node [N, D]."""
+    _require_library()
+    if feats.stride(2) != 1:
+        feats = feats.contiguous()
+    valid = valid.to(torch.bool)
+    if not valid.is_contiguous():
+        valid = valid.contiguous()
+    problem, keep, key = _encoder_problem(feats, valid, tensors, ints, floats)
+    out = feats.new_empty(feats.shape[0], ints[0])
+    cache = _packed_cache(key, _library.mfp_encoder_cache_floats(ctypes.byref(problem)))
     if _library.mfp_encode_agents(ctypes.byref(problem), out.data_ptr(),
                                   torch.get_num_threads(), cache.data_ptr(), cache.numel()):
         raise MemoryError("the agent-encoder kernel could not allocate its scratch buffers")
-    del keep_p, keep_t
+    del keep
     return out
 
 
@@ -801,3 +827,294 @@ def encode_agents(net, feats: Tensor, steps_valid: Tensor) -> Tensor:
     if _in_graph():
         return encode_agents_op(feats, steps_valid, tensors, ints, floats)
     return _encoder_call(feats, steps_valid, tensors, ints, floats)
+
+
+# --- the whole network in one call (branch_kernel.c, mfp_trunk_forward) -----------------------
+
+
+class _Trunk(ctypes.Structure):
+    """The kernel's `Trunk` (branch_kernel.c), field for field."""
+
+    _fields_ = [("encoder", ctypes.POINTER(_Encoder)), ("social", ctypes.POINTER(_Branch)),
+                ("modes", ctypes.POINTER(_Branch))] + [
+        (name, ctypes.c_int64) for name in ("scenes", "agents", "num_modes", "t_f", "types")] + [
+        (name, ctypes.c_void_p) for name in (
+            "agent_type", "agent_mask", "hist", "hist_mask", "type_embed", "target_embed",
+            "queries", "horizon")] + [
+        (name, ctypes.c_void_p * 3) for name in ("head1_w", "head1_b", "head2_w", "head2_b")] + [
+        (name, ctypes.c_void_p) for name in ("offset1_w", "offset1_b", "offset2_w",
+                                             "offset2_b")] + [
+        ("cv_window", ctypes.c_int64), ("speed_scaled", ctypes.c_int32),
+        ("speed_floor", ctypes.c_float)]
+
+# the trunk's own tensors after the encoder's and both spatial stacks': the embeddings, the
+# queries, the horizon, the head's MLPs (first layers, then second layers: traj, vel, score)
+# and the shared offset's MLP (None without one)
+_TRUNK_TENSORS = ("type_embed", "target_embed", "queries", "horizon", "traj1_w", "vel1_w",
+                  "score1_w", "traj1_b", "vel1_b", "score1_b", "traj2_w", "vel2_w", "score2_w",
+                  "traj2_b", "vel2_b", "score2_b", "offset1_w", "offset1_b", "offset2_w",
+                  "offset2_b")
+_TRUNK_INTS = 5  # modes K, T_f, agent types, cv window (0: no anchor), speed-scaled offsets
+
+
+def trunk_eligible(net, hist: Tensor) -> bool:
+    """Whether `trunk` can run `net.forward` (an MFPNet) on histories `hist`: the encoder and
+    both spatial stacks in the kernels' shapes (`encoder_eligible`, `stack_eligible`), the
+    head's (and any shared offset's) MLPs plain fp32 Linears, and F >= 4 (the anchor reads the
+    velocity features 2:4) where the network anchors on constant velocity."""
+    if not (encoder_eligible(net, hist) and stack_eligible(net.social, hist)
+            and stack_eligible(net.modes, hist)):
+        return False
+    fits = net.__dict__.get("_native_trunk_fits")
+    if fits is None:
+        head, dim = net.head, net.social.blocks[0].attn.dim
+        mlps = [head.traj, head.vel, head.score,
+                *([net.shared_offset] if net.shared_offset is not None else [])]
+        fits = (all(_plain_mlp(m) and m[0].in_features == dim and m[0].out_features == dim
+                    for m in mlps)
+                and type(net.type_embed) is torch.nn.Embedding
+                and net.type_embed.weight.dtype == torch.float32
+                and net.type_embed.weight.is_contiguous() and net.type_embed.max_norm is None
+                and net.modes.queries.is_contiguous()
+                and dim == net.temporal.points.pos.shape[1]
+                and (not net.cv_anchor or net.in_features >= 4))
+        net.__dict__["_native_trunk_fits"] = fits
+    return fits
+
+
+def _trunk_inputs(net) -> tuple[list[Tensor | None], list[int], list[float]]:
+    """The trunk call's tensors (the encoder's, `_encoder_inputs`, both spatial stacks'
+    `_stack_tensors`, then `_TRUNK_TENSORS`), integer settings (the encoder's, the social
+    stack's, the mode stack's, then `_TRUNK_INTS`) and float settings (the encoder's, both
+    stacks', the speed floor)."""
+    tensors, ints, floats = _encoder_inputs(net)
+    for stack, kind in ((net.social, "social"), (net.modes, "cross")):
+        s_ints, s_floats = _stack_settings(stack, kind)
+        tensors += _stack_tensors(stack)
+        ints += s_ints
+        floats += s_floats
+    head, offset = net.head, net.shared_offset
+    mlps = (head.traj, head.vel, head.score)
+    tensors += [net.type_embed.weight, net.target_embed, net.modes.queries, net.horizon,
+                *(m[0].weight for m in mlps), *(m[0].bias for m in mlps),
+                *(m[2].weight for m in mlps), *(m[2].bias for m in mlps),
+                *((offset[0].weight, offset[0].bias, offset[2].weight, offset[2].bias)
+                  if offset is not None else (None,) * 4)]
+    floor = net.offset_speed_floor
+    ints += [net.num_modes, net.t_f, net.type_embed.num_embeddings,
+             net.cv_window if net.cv_anchor else 0, int(net.cv_anchor and floor is not None)]
+    floats.append(0.0 if floor is None else float(floor))
+    return tensors, ints, floats
+
+
+class _TrunkBatch(ctypes.Structure):
+    """The kernel's `TrunkBatch` (branch_kernel.c), field for field."""
+
+    _fields_ = [(name, ctypes.c_int64) for name in ("scenes", "agents", "steps", "features")] + [
+        (name, ctypes.c_void_p) for name in ("feats", "hist", "hist_mask", "agent_mask",
+                                             "agent_type")]
+
+
+def _stack_slots(problem: _Branch, keep: list) -> list[tuple[object, str | int]]:
+    """Where `_stack_problem`'s structures hold each of its tensors' addresses (a ctypes array
+    and index, or a structure and field), in the order of `_stack_tensors`."""
+    blocks = keep[0]
+    return [(blocks, j) for j in range(len(blocks))] + [
+        (problem, name) for name in ("norm_w", "norm_b", "pos", "summary")]
+
+
+class _TrunkPlan:
+    """A trunk call's structures for one network's weights and settings, built once: the
+    kernel's `Trunk` with its encoder and stacks, the tensors they point to (kept alive, so the
+    addresses stay theirs) and the packed-weight cache. A call only reads them (the batch goes
+    in its own `TrunkBatch`), so concurrent calls can share a plan; `rebind` re-points it at
+    tensors that moved (under `lock`)."""
+
+    def __init__(self, tensors: list[Tensor | None], ints: list[int],
+                 floats: list[float]) -> None:
+        odd = {(t.dtype, t.device.type) for t in tensors if t is not None
+               and (t.dtype != torch.float32 or t.device.type != "cpu" or not t.is_contiguous())}
+        if odd:
+            raise TypeError(f"the network's weights include {sorted(map(str, odd))} tensors "
+                            "(or non-contiguous ones) but its inputs are float32 CPU tensors: "
+                            "net.float() (and .contiguous() weights) for these inputs, or "
+                            "inputs of the network's dtype and device")
+        trend = ints[1]
+        enc_ints = _ENCODER_INTS + (1 + trend) * _STACK_INTS
+        enc_floats = 1 + (1 + trend) * _STACK_FLOATS
+        # each stack's tensors: its layers' `Block` fields, norm, pos, summary
+        layers = ints[_ENCODER_INTS + _STACK_INTS - 1:enc_ints:_STACK_INTS]  # points (trends)
+        enc_tensors = len(_ENCODER_TENSORS) + sum(n * _BLOCK_FIELDS + 4 for n in layers)
+        social_ints = ints[enc_ints:enc_ints + _STACK_INTS]
+        modes_ints = ints[enc_ints + _STACK_INTS:enc_ints + 2 * _STACK_INTS]
+        modes_k, t_f, types, cv_window, speed_scaled = ints[enc_ints + 2 * _STACK_INTS:]
+        social_end = enc_tensors + social_ints[-1] * _BLOCK_FIELDS + 4
+        modes_end = social_end + modes_ints[-1] * _BLOCK_FIELDS + 4
+        empty = torch.empty(0, 1, social_ints[2])
+        no_valid = torch.empty(0, 1, dtype=torch.bool)
+        encoder, keep_e, _ = _encoder_problem(
+            torch.empty(0, 1, 1), no_valid, tensors[:enc_tensors], ints[:enc_ints],
+            floats[:enc_floats])
+        social, keep_s, _ = _stack_problem(
+            empty, no_valid, None, tensors[enc_tensors:social_end], social_ints,
+            floats[enc_floats:enc_floats + _STACK_FLOATS])
+        modes, keep_m, _ = _stack_problem(
+            empty, no_valid, empty, tensors[social_end:modes_end], modes_ints,
+            floats[enc_floats + _STACK_FLOATS:enc_floats + 2 * _STACK_FLOATS])
+        address = [0 if t is None else t.data_ptr() for t in tensors[modes_end:]]
+        type_embed, target, queries, horizon, *heads = address[:16]
+        head1_w, head1_b, head2_w, head2_b = ((ctypes.c_void_p * 3)(*heads[j:j + 3])
+                                              for j in range(0, 12, 3))
+        trunk = _Trunk(
+            ctypes.pointer(encoder), ctypes.pointer(social), ctypes.pointer(modes), 0, 0,
+            modes_k, t_f, types, 0, 0, 0, 0, type_embed, target, queries, horizon, head1_w,
+            head1_b, head2_w, head2_b, *address[16:], cv_window, speed_scaled, floats[-1])
+        points, trends, keep_p, keep_t = keep_e
+        self.slots = ([(encoder, name) for name in _ENCODER_TENSORS]
+                      + _stack_slots(points, keep_p)
+                      + (_stack_slots(trends, keep_t) if trends is not None else [])
+                      + _stack_slots(social, keep_s) + _stack_slots(modes, keep_m)
+                      + [(trunk, name) for name in ("type_embed", "target_embed", "queries",
+                                                    "horizon")]
+                      + [(trunk, name) for name in ("head1_w", "head1_b", "head2_w", "head2_b")
+                         for _ in range(3)]
+                      + [(trunk, name) for name in ("offset1_w", "offset1_b", "offset2_w",
+                                                    "offset2_b")])
+        # the head's arrays: (structure, field) -> (the field's array, index)
+        for at in range(len(self.slots) - 16, len(self.slots) - 4):
+            obj, name = self.slots[at]
+            self.slots[at] = (getattr(obj, name), (at - (len(self.slots) - 16)) % 3)
+        self.trunk, self.modes_k, self.t_f, self.types = trunk, modes_k, t_f, types
+        self.keep = [encoder, social, modes, keep_e, keep_s, keep_m]
+        self.tensors = tensors
+        self.addresses = [0 if t is None else t.data_ptr() for t in tensors]
+        self.lock = threading.Lock()
+        self.caches: dict[tuple[int, int], Tensor] = {}  # by (T_h, F): the packed embedding
+        # and DFT follow them
+
+    def rebind(self, tensors: list[Tensor | None], addresses: list[int]) -> None:
+        """Point the structures at `tensors` (the same settings; some moved: a graph may
+        materialise its small constants afresh on every call)."""
+        for at, (new, old) in enumerate(zip(addresses, self.addresses, strict=True)):
+            if new != old:
+                obj, key = self.slots[at]
+                if isinstance(key, int):
+                    obj[key] = new
+                else:
+                    setattr(obj, key, new)
+        self.tensors, self.addresses = tensors, addresses
+
+    def run(self, feats: Tensor, hist: Tensor, hist_mask: Tensor, agent_mask: Tensor,
+            agent_type: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """traj, vel [B, K, T_f, 2] and logits [B, K] for the batch: feats and hist
+        [B, A, T_h, F] fp32 (the embedding's input and the raw history, the same tensor
+        without input scaling), hist_mask [B, A, T_h] and agent_mask [B, A] bool, agent_type
+        [B, A] int64, all contiguous."""
+        b, a, steps, features = feats.shape
+        batch = _TrunkBatch(b, a, steps, features, feats.data_ptr(), hist.data_ptr(),
+                            hist_mask.data_ptr(), agent_mask.data_ptr(), agent_type.data_ptr())
+        cache = self.caches.get((steps, features))
+        if cache is None:
+            with torch.inference_mode(False):
+                cache = torch.zeros(_library.mfp_trunk_cache_floats(ctypes.byref(self.trunk),
+                                                                    ctypes.byref(batch)))
+            self.caches[steps, features] = cache
+        traj = feats.new_empty(b, self.modes_k, self.t_f, 2)
+        vel = feats.new_empty(b, self.modes_k, self.t_f, 2)
+        logits = feats.new_empty(b, self.modes_k)
+        status = _library.mfp_trunk_forward(
+            ctypes.byref(self.trunk), ctypes.byref(batch), traj.data_ptr(), vel.data_ptr(),
+            logits.data_ptr(), torch.get_num_threads(), cache.data_ptr(), cache.numel())
+        if status == 2:
+            raise IndexError(f"agent_type holds a value outside 0..{self.types - 1} (the rows "
+                             "of the network's type embedding, mfp.data.batch.AGENT_TYPES)")
+        if status:
+            raise MemoryError("the network kernel could not allocate its scratch buffers")
+        return traj, vel, logits
+
+
+_PLANS: dict[tuple, _TrunkPlan] = {}  # graph calls' plans, by their settings
+_PLAN_LIMIT = 32
+
+
+def _trunk_call(feats: Tensor, hist: Tensor, hist_mask: Tensor, agent_mask: Tensor,
+                agent_type: Tensor, tensors: list[Tensor | None], ints: list[int],
+                floats: list[float]) -> tuple[Tensor, Tensor, Tensor]:
+    """One call of mfp_trunk_forward for a graph (`mfp::trunk`): the plan for these settings,
+    built on the first call and re-pointed at whichever tensors moved since the last (an
+    AOTInductor package passes its small constants as fresh tensors on every call; its
+    matrices stay put)."""
+    _require_library()
+    key = (*ints, *floats)
+    addresses = [0 if t is None else t.data_ptr() for t in tensors]
+    plan = _PLANS.get(key)
+    if plan is None:
+        plan = _PLANS[key] = _TrunkPlan(tensors, ints, floats)
+        while len(_PLANS) > _PLAN_LIMIT:
+            del _PLANS[next(iter(_PLANS))]
+    inputs = _trunk_batch(feats, hist, hist_mask, agent_mask, agent_type)
+    with plan.lock:  # another thread's call may re-point the shared plan
+        if addresses != plan.addresses:
+            plan.rebind(tensors, addresses)
+        return plan.run(*inputs)
+
+
+def _trunk_batch(feats, hist, hist_mask, agent_mask, agent_type) -> tuple[Tensor, ...]:
+    """The batch's tensors as the kernel reads them: contiguous, masks bool, types int64."""
+    return (feats.contiguous(), hist.contiguous(), hist_mask.to(torch.bool).contiguous(),
+            agent_mask.to(torch.bool).contiguous(), agent_type.to(torch.int64).contiguous())
+
+
+def _trunk_fake(feats, hist, hist_mask, agent_mask, agent_type, tensors, ints, floats):
+    b, k, t_f = feats.shape[0], ints[-_TRUNK_INTS], ints[-_TRUNK_INTS + 1]
+    return feats.new_empty(b, k, t_f, 2), feats.new_empty(b, k, t_f, 2), feats.new_empty(b, k)
+
+
+trunk_op = _operator(
+    "mfp::trunk", _trunk_call, "(Tensor feats, Tensor hist, Tensor hist_mask, "
+    "Tensor agent_mask, Tensor agent_type, Tensor?[] tensors, int[] ints, float[] floats) "
+    "-> (Tensor, Tensor, Tensor)", _trunk_fake)
+
+
+# each network's kept plan, its sources and their addresses (outside the module, so copies and
+# pickles of it carry none)
+_EAGER_PLANS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def _sources(net) -> list[tuple[dict, str]]:
+    """Every parameter and buffer of `net`, as the (dict, name) it is found at: what a kept
+    plan checks the addresses of."""
+    return [(d, name) for m in net.modules() for d in (m._parameters, m._buffers)
+            for name in d]
+
+
+def _eager_plan(net) -> _TrunkPlan:
+    """`net`'s plan, rebuilt where any parameter or buffer of the network now has another
+    address than when it was built (replaced, `.data` swapped, moved, reloaded with
+    assign=True). Contents changed in place keep the addresses, and the kernel sees them: it
+    reads the weights where they are, and repacks where their hash changed."""
+    kept = _EAGER_PLANS.get(net)
+    if kept is not None:
+        sources, addresses, plan = kept
+        if [0 if (t := d[name]) is None else t.data_ptr() for d, name in sources] == addresses:
+            return plan
+    plan = _TrunkPlan(*_trunk_inputs(net))
+    sources = _sources(net)
+    _EAGER_PLANS[net] = (
+        sources, [0 if (t := d[name]) is None else t.data_ptr() for d, name in sources], plan)
+    return plan
+
+
+def trunk(net, batch) -> dict[str, Tensor]:
+    """`net.forward(batch)` of an MFPNet in one kernel call (an operator in a graph):
+    {'traj' [B, K, T_f, 2], 'vel' [B, K, T_f, 2], 'logits' [B, K]}. Call only where
+    `trunk_eligible(net, batch.hist)`."""
+    hist = batch.hist
+    feats = hist if net.input_scale is None else hist / net.input_scale
+    if _in_graph():
+        traj, vel, logits = trunk_op(feats, hist, batch.hist_mask, batch.agent_mask,
+                                     batch.agent_type, *_trunk_inputs(net))
+    else:
+        traj, vel, logits = _eager_plan(net).run(*_trunk_batch(
+            feats, hist, batch.hist_mask, batch.agent_mask, batch.agent_type))
+    return {"traj": traj, "vel": vel, "logits": logits}

@@ -52,17 +52,20 @@ Open choices resolved (beyond those in each part's docstring):
   agent independently, so without dropout the values and gradients are those of one pass
   (with it, each chunk draws its own masks, which its recompute replays); a chunked training
   batch costs about one more encoder forward, a chunked evaluation batch nothing measurable.
-  Compiled, exported and traced graphs never chunk.
+  Compiled, exported and traced graphs never chunk, nor does the kernel call below (it runs
+  agent by agent anyway).
 - Agent classes enter as a learnable type embedding added to each agent node before social
   attention (the paper speaks of "heterogeneous agents" but gives no mechanism), and the
   target gets a learnable flag embedding so the social layers can tell it apart from
   neighbours without breaking their permutation symmetry.
 - Every agent of the padded batch runs through the temporal encoder (no data-dependent gather,
   hence no host-device sync); padded agents are masked as keys in every later attention.
-- Speed (not modelling): in eager CPU fp32 inference the forward is three calls of mfp's C
-  kernels (`mfp.model.native`: the per-agent encoder, the social stack, the mode queries; the
-  same function as the modules, tested against them) plus the head and the anchor; training,
-  compiled, exported and traced graphs run the modules' own operators.
+- Speed (not modelling): in eager CPU fp32 inference the whole forward is one call of mfp's C
+  kernels (`mfp.model.native.trunk`: the per-agent encoder, the social stack, the mode
+  queries, the head, the shared offset and the anchor; the same function as the modules,
+  tested against them); graphs traced under `native.graph_kernels()` (the AOTInductor package)
+  hold it as one operator. Training, and graphs traced without it, run the modules' own
+  operators.
 - Defaults: width 64 (C = D = D_p), 4 heads, 2 temporal layers per branch, 2 social and 2
   mode-query layers (the "2 spatial layers"), 3 experts, patch 4 / stride 2 (10 Hz presets;
   use 2 / 1 at 2 Hz), FFN expansion 4, gate hidden width 16, dropout 0.1.
@@ -199,6 +202,8 @@ class MFPNet(nn.Module):
                 f"(t_h, in_features) but got hist {tuple(hist.shape)}; t_h follows the data set "
                 "(its timing, conf/data/*.yaml) and in_features is model.net.in_features: "
                 "build the network with mfp.build.build_net from the data's config.")
+        if native.trunk_eligible(self, hist):  # eager CPU inference: one kernel call
+            return native.trunk(self, batch)
         steps_valid = hist_mask.reshape(b * a, t_h)
         feats = hist if self.input_scale is None else hist / self.input_scale
         feats = feats.reshape(b * a, t_h, f)

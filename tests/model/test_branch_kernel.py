@@ -102,7 +102,8 @@ def test_other_widths_and_strided_tokens(dim, heads, gate_hidden) -> None:
 
 
 def test_wide_heads_through_the_whole_network(scene) -> None:
-    """A network of width 128 with 4 heads (32 lanes each): all three kernel calls."""
+    """A network of width 128 with 4 heads (32 lanes each) through the network's kernel call
+    (tests/model/test_trunk_kernel.py) and through the encoder call alone."""
     torch.manual_seed(5)
     net = MFPNet(t_h=20, t_f=30, hidden=128, heads=4).eval()
     off_symmetric_start(net.modes.blocks, "selective")  # (the social stack is dense)
@@ -113,6 +114,9 @@ def test_wide_heads_through_the_whole_network(scene) -> None:
     fused, composed = both_paths(lambda: net(batch))
     for key in composed:
         torch.testing.assert_close(fused[key], composed[key], atol=2e-4, rtol=1e-5)
+    feats, valid = batch.hist.flatten(0, 1), batch.hist_mask.flatten(0, 1)
+    fused, composed = both_paths(lambda: net.encode_agents(feats, valid))
+    torch.testing.assert_close(fused, composed, atol=2e-4, rtol=1e-5)
 
 
 def test_widths_outside_whole_vectors_keep_the_composed_path() -> None:
@@ -177,23 +181,6 @@ def test_the_thread_count_does_not_change_the_result() -> None:
     finally:
         torch.set_num_threads(previous)
     assert torch.equal(outs[0], outs[1]) and torch.equal(outs[0], outs[2])
-
-
-def test_the_network_runs_three_kernel_calls(monkeypatch, scene) -> None:
-    """An eager inference forward makes one call for the per-agent encoder (embedding, filter,
-    both temporal branches, fusion), one for the social stack and one for the mode queries,
-    and the network's outputs equal the composed ones."""
-    calls = []
-    for name in ("encode_agents", "temporal_branch", "social_stack", "mode_stack"):
-        real = getattr(native, name)
-        monkeypatch.setattr(native, name,
-                            lambda *a, real=real, **k: calls.append(a[0]) or real(*a, **k))
-    net = MFPNet(t_h=20, t_f=30).eval()
-    batch = collate_scenes([scene(9, 20, 30, seed=1, missing=4), scene(4, 20, 30, seed=2)])
-    fused, composed = both_paths(lambda: net(batch))
-    assert calls == [net, net.social, net.modes]
-    for key in composed:
-        torch.testing.assert_close(fused[key], composed[key], atol=1e-4, rtol=1e-5)
 
 
 @pytest.mark.parametrize("mode", MODES)

@@ -2,6 +2,7 @@ import pytest
 import torch
 
 from mfp.data.batch import collate_scenes
+from mfp.model import native
 from mfp.model.network import MFPNet
 
 PRESETS = {
@@ -293,8 +294,10 @@ def test_chunk_rows_leaves_batches_up_to_the_threshold_alone(scene, saved_for_ba
 
 
 def test_chunked_evaluation_gives_the_same_outputs(scene, monkeypatch) -> None:
-    """In evaluation the chunks run one after the other without checkpointing, each through
-    the same encoders, and the outputs are those of one pass."""
+    """In evaluation through the composed modules (the kernel call runs agent by agent and
+    never chunks) the chunks run one after the other without checkpointing, each through the
+    same encoders, and the outputs are those of one pass."""
+    monkeypatch.setattr(native, "_enabled", False)
     batch = collate_scenes([scene(a, 20, 30, seed=a) for a in (3, 8, 5)])  # 24 rows
     chunked = _net(chunk_rows=7)
     rows = []

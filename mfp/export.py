@@ -16,8 +16,8 @@ Batch (B) and agent (A) axes are dynamic in every file. `run_export` writes
     model.aoti.pt2    AOTInductor package: the network traced by torch.export and compiled
                       ahead of time to a C++ shared library (needs a C++ compiler to build;
                       `AotiRunner(path)` runs it). By default (`export.aoti.native_kernels`)
-                      its encoder and attention stacks are calls of mfp's C kernels, the eager
-                      network's fastest path, so running it needs mfp and a C compiler (the
+                      the network is one call of mfp's C kernel, the eager network's fastest
+                      path, so running it needs mfp and a C compiler (the
                       kernel library is built on first use); with `native_kernels=false` it is
                       the standard operators of model.pt2, and runs with torch alone
     export.json       the parity report: max |exported - eager| per output and file, on padded
@@ -118,9 +118,9 @@ def onnx_available() -> str | None:
 def trace_program(net: nn.Module, example: SceneBatch,
                   native_kernels: bool = False) -> torch.export.ExportedProgram:
     """torch.export of `net` with symbolic batch and agent axes; with `native_kernels` the
-    program calls mfp's C kernels as the operators `mfp::encode_agents` and
-    `mfp::attention_stack` (`mfp.model.native.graph_kernels`) where the network's shapes allow,
-    else it holds only standard operators (what ONNX and a portable package need)."""
+    program calls mfp's C kernels as operators (`mfp.model.native.graph_kernels`: an MFPNet is
+    one `mfp::trunk`) where the network's shapes allow, else it holds only standard operators
+    (what ONNX and a portable package need)."""
     wrapped = TensorInputs(net).eval()
     with torch.no_grad(), (native.graph_kernels() if native_kernels else nullcontext()):
         return torch.export.export(wrapped, batch_inputs(example), dynamic_shapes=_dims(),
@@ -187,9 +187,9 @@ def export_aoti(net: nn.Module, example: SceneBatch, path: str | Path, options: 
     renamed, so a crash never leaves a half-written package).
 
     options: inductor options, e.g. `aoti_options(...)`. `native_kernels`: the package calls
-    mfp's C kernels for the encoder and the attention stacks (its own trace; running it then
-    needs `mfp.model.native` importable and its library, built on first use with the machine's
-    C compiler), where the library builds here; False: standard operators only, from
+    mfp's C kernel for the network (its own trace; running it then needs `mfp.model.native`
+    importable and its library, built on first use with the machine's C compiler), where the
+    library builds here; False: standard operators only, from
     `program` when already traced (a package that runs with torch alone). The package's
     metadata says which (`mfp.native_kernels`). Raises AotiUnavailableError without a C++
     compiler (before the trace, which costs seconds).

@@ -20,7 +20,7 @@ is the current time); steps before it that a track was not observed at are False
 used. Observed positions must be finite, and the target must be observed at the current step.
 
 Backends: the network's forward is the only part that changes. `backend="eager"` (default) runs
-the PyTorch module, on CPU in fp32 as three calls of mfp's C kernels (`mfp.model.native`);
+the PyTorch module, on CPU in fp32 as one call of mfp's C kernels (`mfp.model.native`);
 `backend="aoti"` runs an AOTInductor package of it (`mfp.export`, CPU only; by default calling
 the same kernels, level with eager in speed, experiments/RESULTS.md's Table 3):
 the prebuilt file `package=` (e.g. task=export's model.aoti.pt2), or one compiled on first use

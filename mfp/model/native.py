@@ -498,6 +498,9 @@ def _stack_settings(stack, kind: str) -> tuple[list[int], list[float]]:
 
 
 _BLOCK_FIELDS = len(_BranchBlock._fields_)
+# the `Block` fields the kernel packs: the projection's layers and biases, out, up and down
+_PACKED_FIELDS = tuple(i for i, (name, _) in enumerate(_BranchBlock._fields_)
+                       if name.startswith(("proj_", "out_w", "up_w", "down_w")))
 _CACHES: dict[tuple, Tensor] = {}  # packed-weight buffers by the addresses of what they pack
 _CACHE_LIMIT = 32
 
@@ -535,7 +538,10 @@ def _stack_problem(tokens: Tensor, valid: Tensor, context: Tensor | None,
         ctypes.cast(blocks, ctypes.POINTER(_BranchBlock)), _pointer(context),
         *((context.stride(0), context.stride(1), context.shape[1]) if context is not None
           else (0, 0, 0)))
-    return problem, [blocks, tensors], tuple(addresses[:count])
+    # the cache is found by what it packs (a graph may pass small tensors afresh every call)
+    packed = [addresses[layer * _BLOCK_FIELDS + f] for layer in range(layers)
+              for f in _PACKED_FIELDS]
+    return problem, [blocks, tensors], tuple(packed)
 
 
 def _require_library() -> None:
@@ -788,7 +794,8 @@ def _encoder_problem(feats: Tensor, valid: Tensor, tensors: list[Tensor | None],
         embed1_w, embed1_b, embed2_w, embed2_b, dft, parseval, ac, floats[0], gate_w, gate_b,
         mean_proj, band_proj, stride, *mlps,
         ctypes.pointer(points), ctypes.pointer(trends) if trends is not None else None)
-    return problem, [points, trends, keep_p, keep_t], ("encoder", *addresses, *key_p, *key_t)
+    own_packed = (embed1_w, embed2_w, dft, *mlps[0::2])  # the weights it packs
+    return problem, [points, trends, keep_p, keep_t], ("encoder", *own_packed, *key_p, *key_t)
 
 
 def _encoder_call(feats: Tensor, valid: Tensor, tensors: list[Tensor | None], ints: list[int],

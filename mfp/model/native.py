@@ -854,13 +854,6 @@ class _Trunk(ctypes.Structure):
         ("cv_window", ctypes.c_int64), ("speed_scaled", ctypes.c_int32),
         ("speed_floor", ctypes.c_float)]
 
-# the trunk's own tensors after the encoder's and both spatial stacks': the embeddings, the
-# queries, the horizon, the head's MLPs (first layers, then second layers: traj, vel, score)
-# and the shared offset's MLP (None without one)
-_TRUNK_TENSORS = ("type_embed", "target_embed", "queries", "horizon", "traj1_w", "vel1_w",
-                  "score1_w", "traj1_b", "vel1_b", "score1_b", "traj2_w", "vel2_w", "score2_w",
-                  "traj2_b", "vel2_b", "score2_b", "offset1_w", "offset1_b", "offset2_w",
-                  "offset2_b")
 _TRUNK_INTS = 5  # modes K, T_f, agent types, cv window (0: no anchor), speed-scaled offsets
 
 
@@ -891,9 +884,11 @@ def trunk_eligible(net, hist: Tensor) -> bool:
 
 def _trunk_inputs(net) -> tuple[list[Tensor | None], list[int], list[float]]:
     """The trunk call's tensors (the encoder's, `_encoder_inputs`, both spatial stacks'
-    `_stack_tensors`, then `_TRUNK_TENSORS`), integer settings (the encoder's, the social
-    stack's, the mode stack's, then `_TRUNK_INTS`) and float settings (the encoder's, both
-    stacks', the speed floor)."""
+    `_stack_tensors`, then its own: the type embedding, the target flag, the mode queries, the
+    horizon, the head's first layers' weights and biases (traj, vel, score), its second
+    layers' weights and biases, and the shared offset MLP's four (None without one)), integer
+    settings (the encoder's, the social stack's, the mode stack's, then `_TRUNK_INTS`) and
+    float settings (the encoder's, both stacks', the speed floor)."""
     tensors, ints, floats = _encoder_inputs(net)
     for stack, kind in ((net.social, "social"), (net.modes, "cross")):
         s_ints, s_floats = _stack_settings(stack, kind)
@@ -983,14 +978,12 @@ class _TrunkPlan:
                       + _stack_slots(social, keep_s) + _stack_slots(modes, keep_m)
                       + [(trunk, name) for name in ("type_embed", "target_embed", "queries",
                                                     "horizon")]
-                      + [(trunk, name) for name in ("head1_w", "head1_b", "head2_w", "head2_b")
-                         for _ in range(3)]
+                      # (a field's array read back from the structure shares its memory)
+                      + [(getattr(trunk, name), j) for name in ("head1_w", "head1_b",
+                                                                "head2_w", "head2_b")
+                         for j in range(3)]
                       + [(trunk, name) for name in ("offset1_w", "offset1_b", "offset2_w",
                                                     "offset2_b")])
-        # the head's arrays: (structure, field) -> (the field's array, index)
-        for at in range(len(self.slots) - 16, len(self.slots) - 4):
-            obj, name = self.slots[at]
-            self.slots[at] = (getattr(obj, name), (at - (len(self.slots) - 16)) % 3)
         self.trunk, self.modes_k, self.t_f, self.types = trunk, modes_k, t_f, types
         self.keep = [encoder, social, modes, keep_e, keep_s, keep_m]
         self.tensors = tensors

@@ -160,7 +160,9 @@ def test_weights_of_another_dtype_are_refused_with_the_fix(scene) -> None:
 
 def test_a_graph_call_follows_tensors_that_moved(scene) -> None:
     """The operator's plan is kept per setting and re-pointed where a graph passes a tensor
-    at a new address (AOTInductor materialises small constants afresh on every call)."""
+    at a new address (AOTInductor materialises small constants afresh on every call): every
+    pointer of the plan's structures is the address of the tensor now passed, and the outputs
+    are those of the network with the new values."""
     net, batch = perturbed(t_h=20, t_f=30), padded_batch(scene)
     tensors, ints, floats = native._trunk_inputs(net)
     inputs = (batch.hist, batch.hist, batch.hist_mask, batch.agent_mask, batch.agent_type)
@@ -168,12 +170,21 @@ def test_a_graph_call_follows_tensors_that_moved(scene) -> None:
         want = net(batch)
         got = native._trunk_call(*inputs, tensors, ints, floats)
         plan = native._PLANS[(*ints, *floats)]
-        moved = [None if t is None else t.clone() if t.numel() < 4 else t for t in tensors]
+        small = [t is not None and t.numel() < 4 for t in tensors]  # gate biases, the filter's
+        moved = [t + 0.25 if is_small else t for t, is_small in zip(tensors, small, strict=True)]
         again = native._trunk_call(*inputs, moved, ints, floats)
-    assert native._PLANS[(*ints, *floats)] is plan
-    assert plan.tensors is moved
-    for out in (got, again):
-        assert_same(dict(zip(("traj", "vel", "logits"), out)), want, atol=0.0)
+    assert native._PLANS[(*ints, *floats)] is plan and sum(small) >= 4
+    for (holder, key), t in zip(plan.slots, moved, strict=True):
+        pointer = holder[key] if isinstance(key, int) else getattr(holder, key)
+        assert (pointer or 0) == (0 if t is None else t.data_ptr())
+    assert_same(dict(zip(("traj", "vel", "logits"), got)), want, atol=0.0)
+    with torch.no_grad():
+        for t, is_small in zip(tensors, small, strict=True):
+            if is_small:
+                t.add_(0.25)
+    fused, composed = both(net, batch)
+    assert_same(dict(zip(("traj", "vel", "logits"), again)), composed)
+    assert not torch.equal(again[0], got[0])
 
 
 def test_concurrent_calls_give_the_serial_results(scene) -> None:

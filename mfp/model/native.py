@@ -862,6 +862,7 @@ def trunk_eligible(net, hist: Tensor) -> bool:
     both spatial stacks in the kernels' shapes (`encoder_eligible`, `stack_eligible`), the
     head's (and any shared offset's) MLPs plain fp32 Linears, and F >= 4 (the anchor reads the
     velocity features 2:4) where the network anchors on constant velocity."""
+    _follow_replaced_modules(net)
     if not (encoder_eligible(net, hist) and stack_eligible(net.social, hist)
             and stack_eligible(net.modes, hist)):
         return False
@@ -1088,6 +1089,26 @@ def _sources(net) -> list[tuple[dict, str]]:
             for name in d]
 
 
+def _structure(net) -> list[tuple[dict, str, torch.nn.Module]]:
+    """Every submodule of `net` as (its parent's module dict, its name, itself)."""
+    return [(m._modules, name, child) for m in net.modules()
+            for name, child in m._modules.items()]
+
+
+def _follow_replaced_modules(net) -> None:
+    """Where a submodule of `net` was replaced since its plan was built (`net.head.traj =
+    MLP(...)`), forget the plan and every kernel fact cached on the network's modules (their
+    eligibility, parameter places and settings), so they are found again for the modules it
+    has now."""
+    kept = _EAGER_PLANS.get(net)
+    if kept is None or all(d.get(name) is child for d, name, child in kept[2]):
+        return
+    for module in net.modules():
+        for key in [k for k in module.__dict__ if k.startswith("_native_")]:
+            del module.__dict__[key]
+    del _EAGER_PLANS[net]
+
+
 def _eager_plan(net) -> _TrunkPlan:
     """`net`'s plan, rebuilt where any parameter or buffer of the network now has another
     address than when it was built (replaced, `.data` swapped, moved, reloaded with
@@ -1095,13 +1116,14 @@ def _eager_plan(net) -> _TrunkPlan:
     reads the weights where they are, and repacks where their hash changed."""
     kept = _EAGER_PLANS.get(net)
     if kept is not None:
-        sources, addresses, plan = kept
+        sources, addresses, _, plan = kept
         if [0 if (t := d[name]) is None else t.data_ptr() for d, name in sources] == addresses:
             return plan
     plan = _TrunkPlan(*_trunk_inputs(net))
     sources = _sources(net)
     _EAGER_PLANS[net] = (
-        sources, [0 if (t := d[name]) is None else t.data_ptr() for d, name in sources], plan)
+        sources, [0 if (t := d[name]) is None else t.data_ptr() for d, name in sources],
+        _structure(net), plan)
     return plan
 
 

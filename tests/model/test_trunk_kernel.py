@@ -142,6 +142,28 @@ def test_every_kind_of_weight_change_is_seen(scene) -> None:
     assert_same(both(net, batch)[0], previous)  # the original keeps its own weights
 
 
+def test_replaced_submodules_are_followed(scene) -> None:
+    """A submodule replaced after the first call (a new second layer of the head's trajectory
+    MLP, a new output projection in one attention block, a new closing norm) is what the next
+    call computes with."""
+    net, batch = perturbed(t_h=20, t_f=30), padded_batch(scene)
+    previous = both(net, batch)[0]
+    replacements = [
+        lambda: net.head.traj.__setitem__(2, torch.nn.Linear(64, 60)),
+        lambda: setattr(net.social.blocks[0].attn, "out", torch.nn.Linear(64, 64)),
+        lambda: setattr(net.modes, "norm", torch.nn.LayerNorm(64, elementwise_affine=True)),
+    ]
+    for replace in replacements:
+        replace()
+        with torch.no_grad():
+            for p in net.parameters():
+                p.add_(0.01 * torch.randn_like(p))
+        fused, composed = both(net, batch)
+        assert_same(fused, composed)
+        assert not torch.equal(fused["traj"], previous["traj"])
+        previous = fused
+
+
 def test_an_agent_type_outside_the_embedding_is_refused(scene) -> None:
     net, batch = perturbed(t_h=20, t_f=30), padded_batch(scene)
     batch.agent_type[1, 0] = net.type_embed.num_embeddings

@@ -24,7 +24,7 @@ LOGS=${REPRO_LOGS:-logs/repro}
 PY=${PYTHON:-$([ -x .venv/bin/python ] && echo .venv/bin/python || echo python)}  # make install's venv when there is one
 SEEDS=${SEEDS:-1,2,3}
 # (option_warmup is not among them: the recipe has its 20 % warm-up)
-OPTIONS="option_ema,option_mirror,option_extra_targets,option_label_smoothing,option_input_scale,option_shared_offset,option_wta_relax"
+OPTIONS="option_ema,option_mirror,option_extra_targets,option_label_smoothing,option_input_scale,option_shared_offset,option_wta_relax,option_ewta"
 ROWS="full,ablation_filter,ablation_trend,ablation_tsam,ablation_ssam,ablation_patch_loss,attention_dense,attention_sparse,attention_weighted"
 FOLDS="eth,hotel,univ,zara1,zara2"
 AV1=${MFP_AV1_REAL:-../shared/data/argoverse1_dev/argoverse1_dev.tar.xz}

@@ -226,6 +226,7 @@ RANGES: dict[str, Range] = {
     "model.loss.gamma": Range(low=0.0, integer=False),
     "model.loss.label_smoothing": _fraction(high_open=True),
     "model.loss.wta_relax": _fraction(high_open=True),
+    "model.loss.ewta_fraction": _fraction(),
     "model.loss.patch_len": _count(nullable=True),
     "model.loss.patch_stride": _count(nullable=True),
     "eval.corruption.outlier_rate": _fraction(),

@@ -168,8 +168,16 @@ class TrajectoryLitModule(L.LightningModule):
         return self.net(batch)
 
     # ----------------------------------------------------------------------------- steps
-    def _losses(self, batch: SceneBatch, out: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-        return self.loss_fn(out, batch.fut, batch.fut_mask)
+    def _losses(self, batch: SceneBatch, out: dict[str, torch.Tensor],
+                progress: float = 1.0) -> dict[str, torch.Tensor]:
+        return self.loss_fn(out, batch.fut, batch.fut_mask, progress)
+
+    def _progress(self) -> float:
+        """The fraction of training's optimizer steps done (what evolving WTA anneals by)."""
+        total = self.__dict__.get("_total_steps")
+        if total is None:
+            total = self._total_steps = max(1, int(self.trainer.estimated_stepping_batches))
+        return min(1.0, self.global_step / total)
 
     def _log_losses(self, stage: str, losses: dict[str, torch.Tensor], batch_size: int) -> None:
         on_step, sync = stage == "train", stage != "train"
@@ -201,7 +209,12 @@ class TrajectoryLitModule(L.LightningModule):
     def training_step(self, batch: SceneBatch, batch_idx: int) -> torch.Tensor:
         self._batch_ids = list(batch.scene_id)
         out = self.net(batch)
-        losses = self._losses(batch, out)
+        progress = self._progress()
+        losses = self._losses(batch, out, progress)
+        if self.loss_fn.ewta_fraction > 0:
+            self.log("train/wta_winners", float(self.loss_fn.winners(out["traj"].shape[1],
+                                                                    progress)),
+                     on_step=True, batch_size=1)
         finite = bool(torch.isfinite(losses["loss"]))
         if not any_rank(not finite, self.device):
             self._log_losses("train", losses, batch.batch_size)

@@ -10,7 +10,13 @@
   the mean of the other modes' terms `eps` (relaxed winner-takes-all, Rupprecht et al., ICCV
   2017): under plain WTA a mode learns only from the scenes it wins, so a mode that wins few
   keeps whatever it learnt early (on small real data often a fixed offset, the same in every
-  scene); the relaxed term gives every mode a small gradient from every scene.
+  scene); the relaxed term gives every mode a small gradient from every scene. With
+  `ewta_fraction` = f (not in the paper; off by default; not with `wta_relax`) the term is
+  evolving winner-takes-all (Makansi et al., CVPR 2019): the mean term of the k modes closest
+  to the ground truth, k falling from K at the start of training to 1 (plain WTA) once a
+  fraction f of the optimizer steps is done, `k = ceil(K (1 - progress / f))`; every mode
+  trains on every scene at first, and the modes specialise as k falls. The trainer passes
+  `progress`; evaluation and any call without it use k = 1.
 - **L_cls**: cross-entropy of the mode logits against the best mode, or, with
   `soft_temperature`, against `softmax(-displacement / temperature)` over the modes. With
   `label_smoothing` = eps (not in the paper; off by default) the target is mixed with the uniform
@@ -47,6 +53,7 @@ Choices the paper leaves open, and how we resolved them:
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping, Sequence
 
 import torch
@@ -274,6 +281,7 @@ class TrajectoryLoss(nn.Module):
         laplace_eps: float = 1e-6,
         vel_weight: float = 1.0,
         wta_relax: float = 0.0,
+        ewta_fraction: float = 0.0,
         dt: float | None = None,
         soft_temperature: float | None = None,
         label_smoothing: float = 0.0,
@@ -302,6 +310,12 @@ class TrajectoryLoss(nn.Module):
         if not 0.0 <= float(wta_relax) < 1.0:
             raise ValueError(f"model.loss.wta_relax must be in [0, 1), got {wta_relax!r}")
         self.wta_relax = float(wta_relax)
+        if not 0.0 <= float(ewta_fraction) <= 1.0:
+            raise ValueError(f"model.loss.ewta_fraction must be in [0, 1], got {ewta_fraction!r}")
+        if ewta_fraction and wta_relax:
+            raise ValueError("model.loss.ewta_fraction and model.loss.wta_relax are two ways to "
+                             "train more than the winning mode; set one of them (the other 0)")
+        self.ewta_fraction = float(ewta_fraction)
         self.patch_kwargs = dict(
             patch_len=patch_len, patch_stride=patch_stride, patch_len_max=patch_len_max,
             cover_tail=cover_tail, corr_eps=corr_eps, sigma_eps=sigma_eps,
@@ -313,9 +327,25 @@ class TrajectoryLoss(nn.Module):
                              f"future coordinates), got {scale!r}")
         self.register_buffer("scale", scale_t.expand(2).clone(), persistent=False)
 
-    def _reg(self, output: Mapping[str, torch.Tensor], fut, fut_mask, best) -> dict[str, torch.Tensor]:
+    def winners(self, num_modes: int, progress: float = 1.0) -> int:
+        """How many of the closest modes L_reg trains at `progress` (the fraction of training
+        done): 1, or with `ewta_fraction` f, `ceil(K (1 - progress / f))` until progress f."""
+        if self.ewta_fraction == 0 or progress >= self.ewta_fraction:
+            return 1
+        return max(1, min(num_modes, math.ceil(num_modes * (1 - progress / self.ewta_fraction))))
+
+    def _reg(self, output: Mapping[str, torch.Tensor], fut, fut_mask, best, disp,
+             progress: float) -> dict[str, torch.Tensor]:
         """L_reg on the winner (`reg_pos`, `reg_vel` its parts); with `wta_relax` eps, `reg` is
-        `(1 - eps)` times the winner's term plus `eps` times the other modes' mean term."""
+        `(1 - eps)` times the winner's term plus `eps` times the other modes' mean term; with
+        `ewta_fraction`, the mean term of the `winners(K, progress)` closest modes."""
+        k = self.winners(disp.shape[-1], progress)
+        if k > 1:  # evolving WTA: the k closest modes (normalised per valid step, so their mean)
+            closest = disp.topk(k, dim=-1, largest=False).indices  # [B, k]
+            rows = torch.arange(disp.shape[0], device=disp.device)[:, None]
+            return self._mode_reg(output, fut[:, None].expand(-1, k, -1, -1).flatten(0, 1),
+                                  fut_mask[:, None].expand(-1, k, -1).flatten(0, 1),
+                                  lambda x: x[rows, closest].flatten(0, 1))
         winner = self._mode_reg(output, fut, fut_mask, lambda x: _gather_mode(x, best))
         if self.wta_relax == 0:
             return winner
@@ -352,8 +382,10 @@ class TrajectoryLoss(nn.Module):
         return {"reg": pos + self.vel_weight * v, "reg_pos": pos, "reg_vel": v}
 
     def forward(
-        self, output: Mapping[str, torch.Tensor], fut: torch.Tensor, fut_mask: torch.Tensor
+        self, output: Mapping[str, torch.Tensor], fut: torch.Tensor, fut_mask: torch.Tensor,
+        progress: float = 1.0,
     ) -> dict[str, torch.Tensor]:
+        """`progress`: the fraction of training done (only `ewta_fraction` reads it)."""
         fut, fut_mask = target_future(fut, fut_mask)
         # Invalid steps are zero by the batch contract; enforce it so a NaN there cannot leak
         # through the masked sums (0 * NaN = NaN).
@@ -373,7 +405,8 @@ class TrajectoryLoss(nn.Module):
             return fn()
 
         out: dict[str, torch.Tensor] = {}
-        out.update(term(self.alpha, lambda: self._reg(output, fut, fut_mask, best)))
+        out.update(term(self.alpha, lambda: self._reg(output, fut, fut_mask, best, disp,
+                                                       progress)))
         out["cls"] = term(self.beta, lambda: classification_loss(
             output["logits"], best, has_future, disp, self.soft_temperature,
             self.label_smoothing))

@@ -455,3 +455,42 @@ def test_relaxed_wta_trains_every_mode_and_eps_zero_is_plain_wta():
     assert bool((grads[0.05] > 0).all())
     with pytest.raises(ValueError, match="wta_relax"):
         TrajectoryLoss(wta_relax=1.0)
+
+
+def test_evolving_wta_trains_the_closest_modes_then_the_winner():
+    """k = ceil(K (1 - progress / f)) closest modes share L_reg (their mean term); from
+    progress f on, and without a progress, it is plain winner-takes-all."""
+    fut = smooth_future(3, 12)
+    mask = full_mask(3, 12)
+    base = fut[:, None] + torch.randn(3, 4, 12, 2, generator=torch.Generator().manual_seed(4))
+    vel = torch.randn(3, 4, 12, 2, generator=torch.Generator().manual_seed(5))
+    dt = 0.5
+    loss = TrajectoryLoss(alpha=1.0, beta=0.0, gamma=0.0, ewta_fraction=0.5, dt=dt)
+    assert [loss.winners(4, p) for p in (0.0, 0.1, 0.2, 0.3, 0.45, 0.5, 1.0)] == [4, 4, 3, 2, 1,
+                                                                                  1, 1]
+    disp = (base - fut[:, None]).norm(dim=-1).mean(-1)  # [B, K] mean displacement
+    order = disp.argsort(dim=-1)
+    v_gt, v_mask = velocity_targets(fut, mask, dt)
+
+    def term(modes: torch.Tensor) -> torch.Tensor:  # modes [B] -> that mode's L_reg
+        rows = torch.arange(3)
+        return regression_loss(base[rows, modes], fut, mask) + regression_loss(
+            vel[rows, modes], v_gt, v_mask)
+
+    for progress, k in ((0.0, 4), (0.3, 2), (0.5, 1)):
+        traj = base.clone().requires_grad_()
+        got = loss({"traj": traj, "vel": vel, "logits": torch.zeros(3, 4)}, fut, mask,
+                   progress)
+        want = torch.stack([term(order[:, j]) for j in range(k)]).mean()
+        torch.testing.assert_close(got["reg"], want, rtol=1e-5, atol=1e-6)
+        got["loss"].backward()
+        trained = traj.grad.abs().sum(dim=(2, 3)) > 0
+        closest = torch.zeros(3, 4, dtype=torch.bool).scatter_(1, order[:, :k], True)
+        assert torch.equal(trained, closest)
+    plain = TrajectoryLoss(alpha=1.0, beta=0.0, gamma=0.0, dt=dt)
+    out = {"traj": base, "vel": vel, "logits": torch.zeros(3, 4)}
+    torch.testing.assert_close(loss(out, fut, mask)["reg"], plain(out, fut, mask)["reg"])
+    with pytest.raises(ValueError, match="set one of them"):
+        TrajectoryLoss(ewta_fraction=0.3, wta_relax=0.05)
+    with pytest.raises(ValueError, match="ewta_fraction"):
+        TrajectoryLoss(ewta_fraction=1.5)

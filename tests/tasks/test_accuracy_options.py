@@ -1,5 +1,6 @@
 """The accuracy options, each one override, end to end through the real configs on tiny data:
-extra targets, mirror, label smoothing, relaxed winner-takes-all and EMA together; the 10 Hz filter keeps its experts."""
+extra targets, mirror, label smoothing, relaxed winner-takes-all and EMA together (the 10 Hz
+filter keeps its experts), and evolving winner-takes-all annealed by the trainer."""
 
 import json
 
@@ -35,3 +36,21 @@ def test_every_option_trains_and_evaluation_uses_the_averaged_weights(compose_cf
     run(compose_cfg(OPTIONS + ["task=eval", f"ckpt_path={m['best_checkpoint']}"],
                     output=tmp_path / "eval"))
     assert metrics(tmp_path / "eval")["val"] == pytest.approx(m["val"], rel=1e-5, abs=1e-7)
+
+
+def test_evolving_wta_anneals_over_the_run(compose_cfg, tmp_path):
+    """`option_ewta` through the real configs: the trainer passes its progress, so the logged
+    number of trained modes falls from K at the first step to 1 by 30 % of the steps."""
+    import csv
+
+    cfg = compose_cfg(["+experiment=option_ewta", "trainer.max_epochs=2",
+                       "callbacks.plot_val_scenes=null", "callbacks.early_stopping=null"])
+    assert cfg.model.loss.ewta_fraction == 0.3
+    run(cfg)
+    assert metrics(tmp_path / "run")["status"] == "ok"
+    (log,) = (tmp_path / "run").rglob("metrics.csv")
+    winners = [float(r["train/wta_winners"]) for r in csv.DictReader(log.open())
+               if r.get("train/wta_winners")]
+    assert len(winners) >= 10
+    assert winners[0] == cfg.data.num_modes and winners[-1] == 1
+    assert winners == sorted(winners, reverse=True)

@@ -1089,10 +1089,11 @@ def _sources(net) -> list[tuple[dict, str]]:
             for name in d]
 
 
-def _structure(net) -> list[tuple[dict, str, torch.nn.Module]]:
-    """Every submodule of `net` as (its parent's module dict, its name, itself)."""
-    return [(m._modules, name, child) for m in net.modules()
-            for name, child in m._modules.items()]
+def _structure(net) -> tuple[list[tuple[dict, str]], list[torch.nn.Module | None]]:
+    """Every submodule of `net`: where it is found (its parent's module dict and its name) and
+    the module found there now."""
+    places = [(m._modules, name) for m in net.modules() for name in m._modules]
+    return places, [d[name] for d, name in places]
 
 
 def _follow_replaced_modules(net) -> None:
@@ -1101,8 +1102,14 @@ def _follow_replaced_modules(net) -> None:
     eligibility, parameter places and settings), so they are found again for the modules it
     has now."""
     kept = _EAGER_PLANS.get(net)
-    if kept is None or all(d.get(name) is child for d, name, child in kept[2]):
+    if kept is None:
         return
+    places, children = kept[2]
+    try:  # (list equality tests identity first: one C loop)
+        if [d[name] for d, name in places] == children:
+            return
+    except KeyError:  # a submodule deleted
+        pass
     for module in net.modules():
         for key in [k for k in module.__dict__ if k.startswith("_native_")]:
             del module.__dict__[key]

@@ -520,11 +520,24 @@ def _packed_cache(key: tuple, floats: int) -> Tensor:
     return cache
 
 
+def _check_weights(tensors: list[Tensor | None]) -> None:
+    """The kernels read contiguous fp32 CPU weights (eligibility is checked once per module,
+    so a network converted after its first call is caught here)."""
+    odd = {(t.dtype, t.device.type) for t in tensors if t is not None
+           and (t.dtype != torch.float32 or t.device.type != "cpu" or not t.is_contiguous())}
+    if odd:
+        raise TypeError(f"the network's weights include {sorted(map(str, odd))} tensors (or "
+                        "non-contiguous ones) but its inputs are float32 CPU tensors: "
+                        "net.float() (and .contiguous() weights) for these inputs, or inputs "
+                        "of the network's dtype and device")
+
+
 def _stack_problem(tokens: Tensor, valid: Tensor, context: Tensor | None,
              tensors: list[Tensor | None], ints: list[int],
              floats: list[float]) -> tuple[_Branch, list, tuple]:
     """The kernel's `Branch` for a stack call, what it points to (keep it alive through the
     call) and the cache key of its blocks. `tokens` and `context` need unit stride along D."""
+    _check_weights(tensors)
     kind, mode, dim, heads, head_dim, hidden, ffn, layers = ints
     count = layers * _BLOCK_FIELDS
     addresses = [0 if t is None else t.data_ptr() for t in tensors]
@@ -764,6 +777,7 @@ def _encoder_problem(feats: Tensor, valid: Tensor, tensors: list[Tensor | None],
     """The kernel's `Encoder` for `feats` [N, T_h, F] (unit stride along F) and `valid`
     [N, T_h] bool (contiguous), what it points to (keep it alive through the call) and the
     cache key of its weights."""
+    _check_weights(tensors[:len(_ENCODER_TENSORS)])  # (the branches': `_stack_problem`)
     n, steps, features = feats.shape
     channels, trend, bins, experts, patches, patch_len, stride = ints[:_ENCODER_INTS]
     own = len(_ENCODER_TENSORS)
@@ -935,13 +949,7 @@ class _TrunkPlan:
 
     def __init__(self, tensors: list[Tensor | None], ints: list[int],
                  floats: list[float]) -> None:
-        odd = {(t.dtype, t.device.type) for t in tensors if t is not None
-               and (t.dtype != torch.float32 or t.device.type != "cpu" or not t.is_contiguous())}
-        if odd:
-            raise TypeError(f"the network's weights include {sorted(map(str, odd))} tensors "
-                            "(or non-contiguous ones) but its inputs are float32 CPU tensors: "
-                            "net.float() (and .contiguous() weights) for these inputs, or "
-                            "inputs of the network's dtype and device")
+        _check_weights(tensors)
         trend = ints[1]
         enc_ints = _ENCODER_INTS + (1 + trend) * _STACK_INTS
         enc_floats = 1 + (1 + trend) * _STACK_FLOATS

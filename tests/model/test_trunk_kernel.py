@@ -172,12 +172,20 @@ def test_an_agent_type_outside_the_embedding_is_refused(scene) -> None:
 
 
 def test_weights_of_another_dtype_are_refused_with_the_fix(scene) -> None:
+    """Converted after the first call (eligibility is cached per module): the network call and
+    a stack called alone both refuse, naming the fix."""
     net, batch = perturbed(t_h=20, t_f=30), padded_batch(scene)
+    nodes = torch.randn(3, 9, 64)
     with torch.inference_mode():
         net(batch)
+        net.social(nodes, batch.agent_mask)
         net.head.vel[2].weight.data = net.head.vel[2].weight.data.double()
         with pytest.raises(TypeError, match=r"net\.float\(\)"):
             net(batch)
+        up = net.social.blocks[1].ffn[0]
+        up.weight.data = up.weight.data.double()
+        with pytest.raises(TypeError, match=r"net\.float\(\)"):
+            net.social(nodes, batch.agent_mask)
 
 
 def test_a_graph_call_follows_tensors_that_moved(scene) -> None:

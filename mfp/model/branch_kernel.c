@@ -1108,6 +1108,7 @@ int mfp_trunk_forward(const Trunk *net, const TrunkBatch *in, float *traj, float
     const int64_t D = Bp->dim, A = T->agents, K = T->num_modes, n = T->scenes * A;
     for (int64_t i = 0; i < n; ++i)
         if (T->agent_type[i] < 0 || T->agent_type[i] >= T->types) return 2;
+    if (n == 0) return 0;  /* an empty batch: empty outputs (and no zero-size allocation) */
     float *nodes = aligned_alloc(4 * LANES, sizeof(float) * (size_t)whole(2 * n * D, LANES));
     Branch social, modes;
     trunk_branches(T, &social, &modes, nodes != NULL ? nodes + n * D : NULL);

@@ -168,8 +168,11 @@ class TrajectoryLitModule(L.LightningModule):
         return self.net(batch)
 
     # ----------------------------------------------------------------------------- steps
-    def _losses(self, batch: SceneBatch, out: dict[str, torch.Tensor],
-                progress: float = 1.0) -> dict[str, torch.Tensor]:
+    def _losses(self, batch: SceneBatch, out: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        # training passes its progress (evolving winner-takes-all anneals by it); evaluation
+        # is plain winner-takes-all
+        annealing = self.training and self.loss_fn.ewta_fraction > 0
+        progress = self._progress() if annealing else 1.0
         return self.loss_fn(out, batch.fut, batch.fut_mask, progress)
 
     def _progress(self) -> float:
@@ -209,11 +212,10 @@ class TrajectoryLitModule(L.LightningModule):
     def training_step(self, batch: SceneBatch, batch_idx: int) -> torch.Tensor:
         self._batch_ids = list(batch.scene_id)
         out = self.net(batch)
-        progress = self._progress()
-        losses = self._losses(batch, out, progress)
+        losses = self._losses(batch, out)
         if self.loss_fn.ewta_fraction > 0:
             self.log("train/wta_winners", float(self.loss_fn.winners(out["traj"].shape[1],
-                                                                    progress)),
+                                                                    self._progress())),
                      on_step=True, batch_size=1)
         finite = bool(torch.isfinite(losses["loss"]))
         if not any_rank(not finite, self.device):

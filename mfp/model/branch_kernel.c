@@ -10,7 +10,7 @@
  *   - MFPNet.forward: the encoder, the type embeddings, both spatial stacks, the head and the
  *     constant-velocity anchor (`mfp_trunk_forward`, at the end).
  * Everything one agent or scene touches stays in cache between the steps; a batch-1 forward is
- * one call of this file where it was ~220 tensor operators.
+ * one call of this file in place of the composed modules' ~220 tensor operators.
  *
  * What makes one pass per agent exact for a branch: its output is the summary token's state,
  * and every block masks the same keys (the unobserved steps). A masked step is never read as a

@@ -233,15 +233,33 @@ class SelectiveAttention(nn.Module):
             nn.init.zeros_(self.gate_out.bias)
         if mode == "weighted":
             self.mix_logits = nn.Parameter(torch.ones(2))
+        self._pack_projections()
+
+    def projection_layers(self) -> tuple[list[nn.Linear], list[nn.Linear]]:
+        """The query side [gate_q, q] and the context side [kv, gate_k] of the projection
+        (without the gate's layers outside the selective mode), as the module holds them now."""
+        if self.mode == "selective":
+            return [self.gate_q, self.q], [self.kv, self.gate_k]
+        return [self.q], [self.kv]
+
+    def _pack_projections(self) -> None:
         # one GEMM per input tensor: [gate_q | q] from the queries, [k v | gate_k] from the
         # context, all of [gate_q | q | k v | gate_k] when both are the same tensor (this order
         # keeps each side, and q k v, contiguous in the packed output)
-        query_side = [self.gate_q, self.q] if mode == "selective" else [self.q]
-        context_side = [self.kv, self.gate_k] if mode == "selective" else [self.kv]
+        query_side, context_side = self.projection_layers()
         sides = len(query_side)
         self.self_proj = PackedLinear(*query_side, *context_side)
         self.query_proj = self.self_proj.part(0, sides)
         self.context_proj = self.self_proj.part(sides, sides + len(context_side))
+
+    def _follow_projection_layers(self) -> None:
+        """Pack again where a projection layer was replaced (`attn.q = nn.Linear(...)`): a
+        `PackedLinear` computes with the layers it was built from."""
+        query_side, context_side = self.projection_layers()
+        layers = (*query_side, *context_side)
+        if any(now is not packed for now, packed in zip(layers, self.self_proj.layers,
+                                                        strict=True)):
+            self._pack_projections()
 
     def gate(self, query: Tensor, context: Tensor) -> Tensor:
         """G = sigmoid(MLP([s_a ; s_b])) without the concatenation: [B, 1, L_q, L_k]."""
@@ -270,6 +288,7 @@ class SelectiveAttention(nn.Module):
         # gradient of the whole projection)
         # (the C methods split_with_sizes and view: Tensor.split and .unflatten are Python
         # wrappers, a few microseconds per call at batch 1)
+        self._follow_projection_layers()
         if context is query:
             proj = self.self_proj(query)  # [B, L, (H +) 3D (+ H)]: gate_q | q k v | gate_k
             if gated:
@@ -329,6 +348,7 @@ class SelectiveAttention(nn.Module):
         autograd node whose backward is the kernel's, with dropout p on the weights."""
         gated = self.mode == "selective"
         hidden, dim = (self.gate_hidden if gated else 0), self.dim
+        self._follow_projection_layers()
         if context is query:  # [gate_q | q | k | v | gate_k]
             q_src = c_src = self.self_proj(query)
             q_col, k_col = hidden, hidden + dim

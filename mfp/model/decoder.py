@@ -36,6 +36,9 @@ class MultimodalHead(nn.Module):
 
     def forward(self, modes: Tensor) -> dict[str, Tensor]:
         b, k, _ = modes.shape
+        firsts = (self.traj[0], self.vel[0], self.score[0])
+        if any(now is not packed for now, packed in zip(firsts, self.hidden.layers, strict=True)):
+            self.hidden = PackedLinear(*firsts)  # a first layer was replaced: pack the new one
         hidden = self.hidden.split(self.hidden(modes, "relu"))  # 3 x [B, K, D], strided views
         outputs = (second for _, _, second in (self.traj, self.vel, self.score))  # 2nd layers
         traj, vel, score = (linear(h, out) for h, out in zip(hidden, outputs, strict=True))

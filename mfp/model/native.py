@@ -407,7 +407,7 @@ def _fits_branch(block, cross: bool) -> bool:
     attn = block.attn
     up, act, _, down = block.ffn
     hidden = attn.gate_hidden if attn.mode == "selective" else 0
-    plain = [block.norm_q, block.norm_ff, attn.out, up, down, *attn.self_proj.layers,
+    plain = [block.norm_q, block.norm_ff, attn.out, up, down, *sum(attn.projection_layers(), []),
              *([attn.gate_out] if attn.mode == "selective" else []),
              *([block.norm_kv] if cross else [])]
     return ((block.norm_kv is not None) == cross and type(act) is torch.nn.GELU
@@ -450,7 +450,8 @@ def _places(stack) -> list:
             attn = block.attn
             up, _, _, down = block.ffn
             # the projection's layers in the kernel's column order (`_stack_tensors`), up to 4
-            proj = [*attn.self_proj.layers, *[None] * (4 - len(attn.self_proj.layers))]
+            query_side, context_side = attn.projection_layers()
+            proj = [*query_side, *context_side, *[None] * (4 - len(query_side + context_side))]
             listed.append(places(block.norm_q) + [(m, "weight") for m in proj]
                           + [(m, "bias") for m in proj]
                           + places(attn.gate_out if attn.mode == "selective" else None)

@@ -143,13 +143,18 @@ def test_every_kind_of_weight_change_is_seen(scene) -> None:
 
 
 def test_replaced_submodules_are_followed(scene) -> None:
-    """A submodule replaced after the first call (a new second layer of the head's trajectory
-    MLP, a new output projection in one attention block, a new closing norm) is what the next
-    call computes with."""
+    """A submodule replaced after the first call is what the next call computes with, on both
+    paths: a new head MLP and a new query projection (layers the composed path packs into one
+    GEMM), a gate key projection without bias, an output projection, a closing norm."""
+    from mfp.model.layers import MLP
+
     net, batch = perturbed(t_h=20, t_f=30), padded_batch(scene)
     previous = both(net, batch)[0]
     replacements = [
-        lambda: net.head.traj.__setitem__(2, torch.nn.Linear(64, 60)),
+        lambda: setattr(net.head, "traj", MLP(64, 64, 60)),
+        lambda: setattr(net.social.blocks[0].attn, "q", torch.nn.Linear(64, 64)),
+        lambda: setattr(net.temporal.points.blocks[1].attn, "gate_k",
+                        torch.nn.Linear(64, 16, bias=False)),
         lambda: setattr(net.social.blocks[0].attn, "out", torch.nn.Linear(64, 64)),
         lambda: setattr(net.modes, "norm", torch.nn.LayerNorm(64, elementwise_affine=True)),
     ]

@@ -44,7 +44,7 @@ export:                # task=export (mfp/export.py): formats and the parity tol
     freezing: false        # true: weights folded as constants, linears prepacked for oneDNN (as bench.compile_freezing):
                            # the throughput package (0.76x eager at batch 32 against 1.10x; 0.53x at batch 1 against 0.43x)
     max_autotune: false    # benchmark GEMM templates per shape (slower compile)
-    native_kernels: true   # the package calls mfp's C kernels (encoder, attention stacks; mfp/model/native.py):
+    native_kernels: true   # the package calls mfp's C kernel (the whole network as one operator; mfp/model/native.py):
                            # the eager network's speed, but running it needs mfp and a C compiler (built on first use);
                            # false: standard operators only, a package that runs with torch alone
     threads: null          # OpenMP threads compiled into the kernels (null: this process's torch threads)

@@ -157,6 +157,7 @@ class TrajectoryLitModule(L.LightningModule):
                              if isinstance(modes, int) and modes > 1 else None)
         self.skipped_steps = 0
         self._skip_step = False  # the current step's gradients are to be dropped
+        self._total_steps = 1  # optimizer steps of the whole run (`configure_optimizers`)
         self._batch_ids: list[str] = []
         self._rng_to_restore: dict | None = None
 
@@ -176,11 +177,9 @@ class TrajectoryLitModule(L.LightningModule):
         return self.loss_fn(out, batch.fut, batch.fut_mask, progress)
 
     def _progress(self) -> float:
-        """The fraction of training's optimizer steps done (what evolving WTA anneals by)."""
-        total = self.__dict__.get("_total_steps")
-        if total is None:
-            total = self._total_steps = max(1, int(self.trainer.estimated_stepping_batches))
-        return min(1.0, self.global_step / total)
+        """The fraction of training's optimizer steps done (what evolving WTA anneals by; the
+        step count is the schedule's, `configure_optimizers`)."""
+        return min(1.0, self.global_step / self._total_steps)
 
     def _log_losses(self, stage: str, losses: dict[str, torch.Tensor], batch_size: int) -> None:
         on_step, sync = stage == "train", stage != "train"
@@ -382,7 +381,7 @@ class TrajectoryLitModule(L.LightningModule):
             [{"params": decay, "weight_decay": hp.weight_decay},
              {"params": no_decay, "weight_decay": 0.0}],
             lr=hp.lr, betas=tuple(hp.betas))
-        total = max(1, int(self.trainer.estimated_stepping_batches))
+        total = self._total_steps = max(1, int(self.trainer.estimated_stepping_batches))
         warmup = hp.warmup_steps if hp.warmup_steps is not None else int(hp.warmup_ratio * total)
         sched = torch.optim.lr_scheduler.LambdaLR(
             opt, lambda step: warmup_cosine(step, warmup, total, hp.min_lr_ratio))

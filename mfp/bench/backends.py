@@ -9,8 +9,8 @@ an AOTInductor package.
   `compile_*` keys of the bench config to inductor options.
 - `onnxruntime`: the network exported to ONNX with `mfp.export` (or `bench.onnx_path`), run in
   an onnxruntime session with every graph optimisation and `bench.threads` intra-op threads.
-- `aoti`: the network compiled ahead of time by AOTInductor (`mfp.export.export_aoti`, its
-  encoder and attention stacks as calls of mfp's C kernels by default, dynamic
+- `aoti`: the network compiled ahead of time by AOTInductor (`mfp.export.export_aoti`, the
+  network one call of mfp's C kernel by default, dynamic
   batch and agent axes: one compile serves every batch size and the agent sweep), or the package
   at `bench.aoti_path`; run by `mfp.export.AotiRunner`. The compile is timed apart
   (`backend.compile_s`); its inductor options are the `compile_*` keys' (the C++ wrapper is

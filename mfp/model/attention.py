@@ -256,9 +256,7 @@ class SelectiveAttention(nn.Module):
         """Pack again where a projection layer was replaced (`attn.q = nn.Linear(...)`): a
         `PackedLinear` computes with the layers it was built from."""
         query_side, context_side = self.projection_layers()
-        layers = (*query_side, *context_side)
-        if any(now is not packed for now, packed in zip(layers, self.self_proj.layers,
-                                                        strict=True)):
+        if not self.self_proj.packs(query_side + context_side):
             self._pack_projections()
 
     def gate(self, query: Tensor, context: Tensor) -> Tensor:

@@ -37,7 +37,7 @@ class MultimodalHead(nn.Module):
     def forward(self, modes: Tensor) -> dict[str, Tensor]:
         b, k, _ = modes.shape
         firsts = (self.traj[0], self.vel[0], self.score[0])
-        if any(now is not packed for now, packed in zip(firsts, self.hidden.layers, strict=True)):
+        if not self.hidden.packs(firsts):
             self.hidden = PackedLinear(*firsts)  # a first layer was replaced: pack the new one
         hidden = self.hidden.split(self.hidden(modes, "relu"))  # 3 x [B, K, D], strided views
         outputs = (second for _, _, second in (self.traj, self.vel, self.score))  # 2nd layers

@@ -225,6 +225,11 @@ def _pointer(t: Tensor | None) -> int:
     return 0 if t is None else t.data_ptr()
 
 
+def _addresses(tensors) -> list[int]:
+    """`_pointer` of each (inlined: the graph call takes ~240 per call)."""
+    return [0 if t is None else t.data_ptr() for t in tensors]
+
+
 class _Spec(NamedTuple):
     """What a call passes besides its tensors: the column layout, the heads, the mode."""
 
@@ -423,7 +428,13 @@ def stack_eligible(stack, tokens: Tensor) -> bool:
     TemporalBranch, SocialEncoder or ModeQueryDecoder) on `tokens`: eager CPU fp32 inference
     (no autograd, eval mode: no dropout) with the library built, at least one block, and every
     block in the kernel's shapes (`_fits_branch`, checked once per module)."""
-    if torch.is_grad_enabled() or stack.training or not stack.blocks or not _stack_input(tokens):
+    return not torch.is_grad_enabled() and _stack_input(tokens) and _stack_fits(stack)
+
+
+def _stack_fits(stack) -> bool:
+    """`stack_eligible` without the input and autograd tests: eval mode, at least one block,
+    every block in the kernel's shapes (checked once per module)."""
+    if stack.training or not stack.blocks:
         return False
     fits = stack.__dict__.get("_native_fits")
     if fits is None:
@@ -541,7 +552,7 @@ def _stack_problem(tokens: Tensor, valid: Tensor, context: Tensor | None,
     _check_weights(tensors)
     kind, mode, dim, heads, head_dim, hidden, ffn, layers = ints
     count = layers * _BLOCK_FIELDS
-    addresses = [0 if t is None else t.data_ptr() for t in tensors]
+    addresses = _addresses(tensors)
     blocks = (ctypes.c_void_p * count)(*addresses[:count])  # layout of `Block[layers]`
     norm_w, norm_b, pos, summary = addresses[count:count + 4]
     problem = _Branch(
@@ -715,9 +726,14 @@ def encoder_eligible(net, feats: Tensor) -> bool:
     temporal branches in the stack kernel's shapes (`stack_eligible`), the embedding, trend
     and fusion MLPs plain fp32 Linears, channels a whole number of 16-lane vectors, and the
     MoE filter (or none) within the kernel's fixed buffers (checked once per network)."""
+    return not torch.is_grad_enabled() and _stack_input(feats) and _encoder_fits(net)
+
+
+def _encoder_fits(net) -> bool:
+    """`encoder_eligible` without the input and autograd tests."""
     temporal = net.temporal
-    if not stack_eligible(temporal.points, feats) or (
-            temporal.trends is not None and not stack_eligible(temporal.trends, feats)):
+    if not _stack_fits(temporal.points) or (
+            temporal.trends is not None and not _stack_fits(temporal.trends)):
         return False
     fits = net.__dict__.get("_native_encoder_fits")
     if fits is None:
@@ -773,40 +789,56 @@ def _encoder_inputs(net) -> tuple[list[Tensor | None], list[int], list[float]]:
     return tensors, ints, floats
 
 
+_Flat = tuple[list, list, list]  # (tensors, ints, floats) of a call, or of one part of it
+
+
+def _take_stacks(rest: _Flat, count: int) -> tuple[list[_Flat], _Flat]:
+    """The first `count` stacks' parts of the flat lists `rest` (each stack: its layers'
+    `Block` fields, norm, pos and summary; `_stack_settings`' ints and floats, the layer count
+    last of the ints) and what follows them."""
+    tensors, ints, floats = rest
+    stacks = []
+    for _ in range(count):
+        n = ints[_STACK_INTS - 1] * _BLOCK_FIELDS + 4
+        stacks.append((tensors[:n], ints[:_STACK_INTS], floats[:_STACK_FLOATS]))
+        tensors, ints, floats = tensors[n:], ints[_STACK_INTS:], floats[_STACK_FLOATS:]
+    return stacks, (tensors, ints, floats)
+
+
+def _encoder_parts(tensors, ints, floats) -> tuple[_Flat, list[_Flat], _Flat]:
+    """The encoder's own part of flat lists that start with `_encoder_inputs`, its branches'
+    parts (points, then trends where it has them) and what follows them."""
+    own = (tensors[:len(_ENCODER_TENSORS)], ints[:_ENCODER_INTS], floats[:1])
+    branches, rest = _take_stacks((tensors[len(_ENCODER_TENSORS):], ints[_ENCODER_INTS:],
+                                   floats[1:]), 1 + ints[1])  # ints[1]: the trend branch
+    return own, branches, rest
+
+
 def _encoder_problem(feats: Tensor, valid: Tensor, tensors: list[Tensor | None],
                      ints: list[int], floats: list[float]) -> tuple[_Encoder, list, tuple]:
     """The kernel's `Encoder` for `feats` [N, T_h, F] (unit stride along F) and `valid`
     [N, T_h] bool (contiguous), what it points to (keep it alive through the call) and the
-    cache key of its weights."""
-    _check_weights(tensors[:len(_ENCODER_TENSORS)])  # (the branches': `_stack_problem`)
+    cache key of its weights. The flat lists may go on past the encoder's part (the network
+    call's do)."""
+    (own, own_ints, own_floats), branches, _ = _encoder_parts(tensors, ints, floats)
+    _check_weights(own)  # (the branches': `_stack_problem`)
     n, steps, features = feats.shape
-    channels, trend, bins, experts, patches, patch_len, stride = ints[:_ENCODER_INTS]
-    own = len(_ENCODER_TENSORS)
-    # the points branch's settings, then the trend branch's (`_stack_settings`)
-    p_ints = ints[_ENCODER_INTS:_ENCODER_INTS + _STACK_INTS]
-    t_ints = ints[_ENCODER_INTS + _STACK_INTS:_ENCODER_INTS + (1 + trend) * _STACK_INTS]
-    p_floats = floats[1:1 + _STACK_FLOATS]
-    t_floats = floats[1 + _STACK_FLOATS:1 + (1 + trend) * _STACK_FLOATS]
-    per_stack = p_ints[-1] * _BLOCK_FIELDS + 4  # its layers' `Block` fields, norm, pos, summary
+    channels, trend, bins, experts, patches, patch_len, stride = own_ints
     dummy = feats.new_empty(0, 1, channels)  # the branches read their tokens from the encoder
-    points, keep_p, key_p = _stack_problem(dummy, valid[:0], None, tensors[own:own + per_stack],
-                                           p_ints, p_floats)
+    points, keep_p, key_p = _stack_problem(dummy, valid[:0], None, *branches[0])
     points.length = steps
     trends = keep_t = None
     key_t: tuple = ()
     if trend:
-        t_per_stack = t_ints[-1] * _BLOCK_FIELDS + 4
-        trends, keep_t, key_t = _stack_problem(
-            dummy, valid[:0], None, tensors[own + per_stack:own + per_stack + t_per_stack],
-            t_ints, t_floats)
+        trends, keep_t, key_t = _stack_problem(dummy, valid[:0], None, *branches[1])
         trends.length = patches
-    addresses = [0 if t is None else t.data_ptr() for t in tensors[:own]]
+    addresses = _addresses(own)
     (embed1_w, embed1_b, embed2_w, embed2_b, dft, parseval, ac, gate_w, gate_b, mean_proj,
      band_proj, *mlps) = addresses
     problem = _Encoder(
         n, steps, features, channels, trend, bins, experts, patches, patch_len,
         feats.data_ptr(), feats.stride(0), feats.stride(1), valid.data_ptr(), valid.stride(0),
-        embed1_w, embed1_b, embed2_w, embed2_b, dft, parseval, ac, floats[0], gate_w, gate_b,
+        embed1_w, embed1_b, embed2_w, embed2_b, dft, parseval, ac, own_floats[0], gate_w, gate_b,
         mean_proj, band_proj, stride, *mlps,
         ctypes.pointer(points), ctypes.pointer(trends) if trends is not None else None)
     own_packed = (embed1_w, embed2_w, dft, *mlps[0::2])  # the weights it packs
@@ -877,9 +909,11 @@ def trunk_eligible(net, hist: Tensor) -> bool:
     both spatial stacks in the kernels' shapes (`encoder_eligible`, `stack_eligible`), the
     head's (and any shared offset's) MLPs plain fp32 Linears, and F >= 4 (the anchor reads the
     velocity features 2:4) where the network anchors on constant velocity."""
+    # (the input and autograd tests once, for every part)
+    if torch.is_grad_enabled() or not _stack_input(hist):
+        return False
     _follow_replaced_modules(net)
-    if not (encoder_eligible(net, hist) and stack_eligible(net.social, hist)
-            and stack_eligible(net.modes, hist)):
+    if not (_encoder_fits(net) and _stack_fits(net.social) and _stack_fits(net.modes)):
         return False
     fits = net.__dict__.get("_native_trunk_fits")
     if fits is None:
@@ -950,37 +984,24 @@ class _TrunkPlan:
 
     def __init__(self, tensors: list[Tensor | None], ints: list[int],
                  floats: list[float]) -> None:
-        _check_weights(tensors)
-        trend = ints[1]
-        enc_ints = _ENCODER_INTS + (1 + trend) * _STACK_INTS
-        enc_floats = 1 + (1 + trend) * _STACK_FLOATS
-        # each stack's tensors: its layers' `Block` fields, norm, pos, summary
-        layers = ints[_ENCODER_INTS + _STACK_INTS - 1:enc_ints:_STACK_INTS]  # points (trends)
-        enc_tensors = len(_ENCODER_TENSORS) + sum(n * _BLOCK_FIELDS + 4 for n in layers)
-        social_ints = ints[enc_ints:enc_ints + _STACK_INTS]
-        modes_ints = ints[enc_ints + _STACK_INTS:enc_ints + 2 * _STACK_INTS]
-        modes_k, t_f, types, cv_window, speed_scaled = ints[enc_ints + 2 * _STACK_INTS:]
-        social_end = enc_tensors + social_ints[-1] * _BLOCK_FIELDS + 4
-        modes_end = social_end + modes_ints[-1] * _BLOCK_FIELDS + 4
-        empty = torch.empty(0, 1, social_ints[2])
+        _, _, after_encoder = _encoder_parts(tensors, ints, floats)
+        (social_part, modes_part), (own, own_ints, own_floats) = _take_stacks(after_encoder, 2)
+        _check_weights(own)  # (the encoder's and the stacks': their problems)
+        modes_k, t_f, types, cv_window, speed_scaled = own_ints
+        empty = torch.empty(0, 1, social_part[1][2])  # [0, 1, D]
         no_valid = torch.empty(0, 1, dtype=torch.bool)
-        encoder, keep_e, _ = _encoder_problem(
-            torch.empty(0, 1, 1), no_valid, tensors[:enc_tensors], ints[:enc_ints],
-            floats[:enc_floats])
-        social, keep_s, _ = _stack_problem(
-            empty, no_valid, None, tensors[enc_tensors:social_end], social_ints,
-            floats[enc_floats:enc_floats + _STACK_FLOATS])
-        modes, keep_m, _ = _stack_problem(
-            empty, no_valid, empty, tensors[social_end:modes_end], modes_ints,
-            floats[enc_floats + _STACK_FLOATS:enc_floats + 2 * _STACK_FLOATS])
-        address = [0 if t is None else t.data_ptr() for t in tensors[modes_end:]]
+        encoder, keep_e, _ = _encoder_problem(torch.empty(0, 1, 1), no_valid, tensors, ints,
+                                              floats)
+        social, keep_s, _ = _stack_problem(empty, no_valid, None, *social_part)
+        modes, keep_m, _ = _stack_problem(empty, no_valid, empty, *modes_part)
+        address = _addresses(own)
         type_embed, target, queries, horizon, *heads = address[:16]
         head1_w, head1_b, head2_w, head2_b = ((ctypes.c_void_p * 3)(*heads[j:j + 3])
                                               for j in range(0, 12, 3))
         trunk = _Trunk(
             ctypes.pointer(encoder), ctypes.pointer(social), ctypes.pointer(modes), 0, 0,
             modes_k, t_f, types, 0, 0, 0, 0, type_embed, target, queries, horizon, head1_w,
-            head1_b, head2_w, head2_b, *address[16:], cv_window, speed_scaled, floats[-1])
+            head1_b, head2_w, head2_b, *address[16:], cv_window, speed_scaled, own_floats[0])
         points, trends, keep_p, keep_t = keep_e
         self.slots = ([(encoder, name) for name in _ENCODER_TENSORS]
                       + _stack_slots(points, keep_p)
@@ -997,7 +1018,7 @@ class _TrunkPlan:
         self.trunk, self.modes_k, self.t_f, self.types = trunk, modes_k, t_f, types
         self.keep = [encoder, social, modes, keep_e, keep_s, keep_m]
         self.tensors = tensors
-        self.addresses = [0 if t is None else t.data_ptr() for t in tensors]
+        self.addresses = _addresses(tensors)
         self.lock = threading.Lock()
         self.caches: dict[tuple[int, int], Tensor] = {}  # by (T_h, F): the packed embedding
         # and DFT follow them
@@ -1056,7 +1077,7 @@ def _trunk_call(feats: Tensor, hist: Tensor, hist_mask: Tensor, agent_mask: Tens
     matrices stay put)."""
     _require_library()
     key = (*ints, *floats)
-    addresses = [0 if t is None else t.data_ptr() for t in tensors]
+    addresses = _addresses(tensors)
     plan = _PLANS.get(key)
     if plan is None:
         plan = _PLANS[key] = _TrunkPlan(tensors, ints, floats)
@@ -1098,6 +1119,11 @@ def _sources(net) -> list[tuple[dict, str]]:
             for name in d]
 
 
+def _source_addresses(sources: list[tuple[dict, str]]) -> list[int]:
+    """The address of the tensor each (dict, name) of `_sources` holds now."""
+    return [0 if (t := d[name]) is None else t.data_ptr() for d, name in sources]
+
+
 def _structure(net) -> tuple[list[tuple[dict, str]], list[torch.nn.Module | None]]:
     """Every submodule of `net`: where it is found (its parent's module dict and its name) and
     the module found there now."""
@@ -1133,13 +1159,11 @@ def _eager_plan(net) -> _TrunkPlan:
     kept = _EAGER_PLANS.get(net)
     if kept is not None:
         sources, addresses, _, plan = kept
-        if [0 if (t := d[name]) is None else t.data_ptr() for d, name in sources] == addresses:
+        if _source_addresses(sources) == addresses:
             return plan
     plan = _TrunkPlan(*_trunk_inputs(net))
     sources = _sources(net)
-    _EAGER_PLANS[net] = (
-        sources, [0 if (t := d[name]) is None else t.data_ptr() for d, name in sources],
-        _structure(net), plan)
+    _EAGER_PLANS[net] = (sources, _source_addresses(sources), _structure(net), plan)
     return plan
 
 

@@ -106,6 +106,12 @@ class PackedLinear:
                   else layer.weight.new_zeros(layer.out_features) for layer in self.layers]
         return weight, torch.cat(biases)
 
+    def packs(self, layers) -> bool:
+        """Whether this packs exactly `layers` (the same modules, in order): a module that
+        replaced one of its layers (`attn.q = nn.Linear(...)`) must pack the new one."""
+        return len(layers) == len(self.layers) and all(
+            now is packed for now, packed in zip(layers, self.layers))
+
     def packed(self) -> tuple[Tensor, Tensor | None]:
         """The stacked (weight [sum out, in], bias [sum out])."""
         if len(self.layers) == 1:  # nothing to stack

@@ -21,9 +21,9 @@ Open choices resolved:
 
 Both stacks mask the same keys (agent padding), so `MFPNet` builds that mask once per batch and
 hands it to both (its rows broadcast over any number of queries). In eager CPU inference each
-stack is one call of a C kernel instead, scene by scene (`mfp.model.native.social_stack`,
-`mode_stack`: the same function, tests/model/test_branch_kernel.py), which masks the padding
-itself.
+stack is a C kernel instead, scene by scene, which masks the padding itself: part of MFPNet's
+one kernel call, or one call of its own for a stack run alone (`mfp.model.native.social_stack`,
+`mode_stack`: the same function, tests/model/test_branch_kernel.py).
 """
 
 from __future__ import annotations

@@ -26,7 +26,7 @@ exactly the last row of the full block at 1 / L of its query-side cost (attentio
 output projection, FFN). One causal mask per branch serves every block (the last one reads its
 last row). `encode` keeps the full stack for analysis; tests check `forward == encode[:, -1]`.
 In eager CPU inference a branch is one call of a C kernel (`mfp.model.native.temporal_branch`,
-and MFPNet runs both branches inside its per-agent encoder call): it keeps only the observed
+and MFPNet runs both branches inside its one kernel call): it keeps only the observed
 steps and the summary token of each agent, the same function (the masked steps never reach the
 summary), with the agent's tokens in cache through every block. Elsewhere (training, compile,
 export) the composed ops below run, their token-wide GEMMs as fused oneDNN calls at inference

@@ -846,11 +846,51 @@ static void encode_agent(const Encoder *E, const EncoderPacked *P, const Packed 
     gemm(X->z_hidden, D, 1, D, P->fuse2, D, E->fuse2_b, D, dst, D, PLAIN);
 }
 
+enum { ENCODER_PACKS = 7, HEAD_PACKS = 4 };  /* the most packs of encoder_packs / head_packs */
+
+static float *advance(float *at, int64_t floats) { return at != NULL ? at + floats : NULL; }
+
+static int64_t encoder_layers(const Encoder *E) {
+    return E->points->layers + (E->trends != NULL ? E->trends->layers : 0);
+}
+
+/* Lays out every packed weight of an encoder call from `at` (NULL: only counts): the points
+ * branch's blocks into W, the trends branch's after them, the encoder's own into P; appends
+ * their packs to `packs` (NULL: only counts). Returns the floats they take. */
+static int64_t encoder_layout(const Encoder *E, float *at, Packed *W, EncoderPacked *P,
+                              Pack *packs, int64_t *n) {
+    const Branch *Bp = E->points, *Bt = E->trends;
+    int64_t used = branch_packs(Bp, at, W, packs, n);
+    if (Bt != NULL)
+        used += branch_packs(Bt, advance(at, used), W != NULL ? W + Bp->layers : NULL, packs, n);
+    return used + encoder_packs(E, advance(at, used), P, packs, n);
+}
+
+/* One thread's buffers for encode_agent; `ready` is 0 where one could not be had. */
+typedef struct {
+    Scratch points, trends;
+    EncoderScratch X;
+    float *bp, *bt;
+    uint8_t *bx;
+    int ready;
+} EncoderThread;
+
+static void encoder_thread(const Encoder *E, EncoderThread *T) {
+    T->bp = scratch(E->points, &T->points);
+    T->bt = E->trends != NULL ? scratch(E->trends, &T->trends) : NULL;
+    T->bx = encoder_scratch(E, &T->X);
+    T->ready = T->bp != NULL && T->bx != NULL && (E->trends == NULL || T->bt != NULL);
+}
+
+static void encoder_thread_free(EncoderThread *T) {
+    free(T->bp);
+    free(T->bt);
+    free(T->bx);
+}
+
 /* Floats of the caller's cache for an encoder call (its packed weights and the header). */
 int64_t mfp_encoder_cache_floats(const Encoder *E) {
-    return branch_packs(E->points, NULL, NULL, NULL, NULL)
-           + (E->trends != NULL ? branch_packs(E->trends, NULL, NULL, NULL, NULL) : 0)
-           + encoder_packs(E, NULL, NULL, NULL, NULL) + HEADER_FLOATS;
+    return encoder_layout(E, NULL, NULL, NULL, NULL, NULL) + HEADER_FLOATS;
 }
 
 /* Every agent's temporal node [count][D] into `out`; `cache` [capacity] the caller's
@@ -858,14 +898,11 @@ int64_t mfp_encoder_cache_floats(const Encoder *E) {
  * or the cache is too small. */
 int mfp_encode_agents(const Encoder *E, float *out, int threads, float *cache,
                       int64_t capacity) {
-    const Branch *Bp = E->points, *Bt = E->trends;
-    const int64_t layers = Bp->layers + (Bt != NULL ? Bt->layers : 0);
-    const int64_t size_p = branch_packs(Bp, NULL, NULL, NULL, NULL);
-    const int64_t size_t_ = Bt != NULL ? branch_packs(Bt, NULL, NULL, NULL, NULL) : 0;
-    const int64_t size_e = encoder_packs(E, NULL, NULL, NULL, NULL);
-    float *packed = packed_buffer(cache, capacity, size_p + size_t_ + size_e);
+    const int64_t layers = encoder_layers(E);
+    float *packed = packed_buffer(cache, capacity,
+                                  encoder_layout(E, NULL, NULL, NULL, NULL, NULL));
     Packed *W = malloc(sizeof(Packed) * (size_t)layers);
-    Pack *packs = malloc(sizeof(Pack) * (size_t)(PACKS_PER_BLOCK * layers + 8));
+    Pack *packs = malloc(sizeof(Pack) * (size_t)(PACKS_PER_BLOCK * layers + ENCODER_PACKS));
     if (packed == NULL || W == NULL || packs == NULL) {
         free(W);
         free(packs);
@@ -873,31 +910,24 @@ int mfp_encode_agents(const Encoder *E, float *out, int threads, float *cache,
     }
     int64_t n_packs = 0;
     EncoderPacked P;
-    branch_packs(Bp, packed, W, packs, &n_packs);
-    if (Bt != NULL) branch_packs(Bt, packed + size_p, W + Bp->layers, packs, &n_packs);
-    encoder_packs(E, packed + size_p + size_t_, &P, packs, &n_packs);
+    encoder_layout(E, packed, W, &P, packs, &n_packs);
     uint64_t key[2] = {0, 0};
     int failed = 0, valid = 0;
 #pragma omp parallel num_threads(threads) reduction(| : failed)
     {
         pack_or_reuse(cache, packs, n_packs, key, &valid);
-        Scratch Sp, St;
-        EncoderScratch X;
-        float *bp = scratch(Bp, &Sp);
-        float *bt = Bt != NULL ? scratch(Bt, &St) : NULL;
-        uint8_t *bx = encoder_scratch(E, &X);
-        const int ready = bp != NULL && bx != NULL && (Bt == NULL || bt != NULL);
+        EncoderThread enc;
+        encoder_thread(E, &enc);
 #pragma omp for schedule(static)
         for (int64_t i = 0; i < E->count; ++i) {
-            if (!ready) {
+            if (!enc.ready) {
                 failed = 1;
                 continue;
             }
-            encode_agent(E, &P, W, W + Bp->layers, &Sp, &St, &X, i, out + i * Bp->dim);
+            encode_agent(E, &P, W, W + E->points->layers, &enc.points, &enc.trends, &enc.X, i,
+                         out + i * E->points->dim);
         }
-        free(bp);
-        free(bt);
-        free(bx);
+        encoder_thread_free(&enc);
     }
     if (!valid) cache_store(cache, key);
     free(W);
@@ -949,11 +979,12 @@ typedef struct {
     const int64_t *agent_type;
 } TrunkBatch;
 
-/* The call's own copies of the network's structures with the batch's fields set. */
+/* The call's own copies of the network's structures with the batch's fields set (the mode
+ * stack's context, the social states, is set once they have a buffer). */
 typedef struct {
     Trunk trunk;
     Encoder encoder;
-    Branch points;
+    Branch points, social, modes;
 } TrunkCall;
 
 static void trunk_call(const Trunk *net, const TrunkBatch *in, TrunkCall *call) {
@@ -979,6 +1010,19 @@ static void trunk_call(const Trunk *net, const TrunkBatch *in, TrunkCall *call) 
     T->agent_mask = in->agent_mask;
     T->hist = in->hist;
     T->hist_mask = in->hist_mask;
+    const int64_t D = call->points.dim;
+    call->social = *net->social;
+    call->social.count = in->scenes;
+    call->social.length = in->agents;
+    call->social.context = NULL;
+    call->social.context_len = 0;
+    call->modes = *net->modes;
+    call->modes.count = in->scenes;
+    call->modes.length = net->num_modes;
+    call->modes.context = NULL;
+    call->modes.c_batch = in->agents * D;
+    call->modes.c_row = D;
+    call->modes.context_len = in->agents;
 }
 
 /* y[o] = b[o] + sum_c x[c] w[o][c] for o < outs (w PyTorch's [out][in], in a multiple of 16) */
@@ -1063,21 +1107,18 @@ static void decode_scene(const Trunk *T, float *const *head_w, const float *ea, 
         }
 }
 
-/* The branches the call runs, their shapes set for this batch. */
-static void trunk_branches(const Trunk *T, Branch *social, Branch *modes, float *states) {
-    const int64_t D = T->encoder->points->dim;
-    *social = *T->social;
-    social->count = T->scenes;
-    social->length = T->agents;
-    social->context = NULL;
-    social->context_len = 0;
-    *modes = *T->modes;
-    modes->count = T->scenes;
-    modes->length = T->num_modes;
-    modes->context = states;
-    modes->c_batch = T->agents * D;
-    modes->c_row = D;
-    modes->context_len = T->agents;
+/* Lays out every packed weight of a trunk call from `at` (NULL: only counts): the encoder's
+ * (`encoder_layout`, its blocks first in W), the social stack's, the mode stack's blocks after
+ * them in W, the head's first layers into `head_w`; appends the packs (NULL: only counts).
+ * Returns the floats they take. */
+static int64_t trunk_layout(const TrunkCall *C, float *at, Packed *W, EncoderPacked *P,
+                            float **head_w, Pack *packs, int64_t *n) {
+    const int64_t enc = encoder_layers(&C->encoder);
+    int64_t used = encoder_layout(&C->encoder, at, W, P, packs, n);
+    used += branch_packs(&C->social, advance(at, used), W != NULL ? W + enc : NULL, packs, n);
+    used += branch_packs(&C->modes, advance(at, used),
+                         W != NULL ? W + enc + C->social.layers : NULL, packs, n);
+    return used + head_packs(&C->trunk, C->points.dim, advance(at, used), head_w, packs, n);
 }
 
 /* Floats of the caller's cache for a trunk call on this batch's T and F (every packed weight
@@ -1085,13 +1126,7 @@ static void trunk_branches(const Trunk *T, Branch *social, Branch *modes, float 
 int64_t mfp_trunk_cache_floats(const Trunk *net, const TrunkBatch *in) {
     TrunkCall call;
     trunk_call(net, in, &call);
-    const Trunk *T = &call.trunk;
-    Branch social, modes;
-    trunk_branches(T, &social, &modes, NULL);
-    const int64_t D = T->encoder->points->dim;
-    return mfp_encoder_cache_floats(T->encoder) + branch_packs(&social, NULL, NULL, NULL, NULL)
-           + branch_packs(&modes, NULL, NULL, NULL, NULL)
-           + head_packs(T, D, NULL, NULL, NULL, NULL);
+    return trunk_layout(&call, NULL, NULL, NULL, NULL, NULL, NULL) + HEADER_FLOATS;
 }
 
 /* MFPNet.forward for the batch: traj, vel [B][K][T_f][2] and logits [B][K] into the outputs;
@@ -1103,71 +1138,53 @@ int mfp_trunk_forward(const Trunk *net, const TrunkBatch *in, float *traj, float
     TrunkCall call;
     trunk_call(net, in, &call);
     const Trunk *T = &call.trunk;
-    const Encoder *E = T->encoder;
-    const Branch *Bp = E->points, *Bt = E->trends;
-    const int64_t D = Bp->dim, A = T->agents, K = T->num_modes, n = T->scenes * A;
+    const Encoder *E = &call.encoder;
+    const Branch *social = &call.social, *modes = &call.modes;
+    const int64_t D = call.points.dim, A = T->agents, K = T->num_modes, n = T->scenes * A;
     for (int64_t i = 0; i < n; ++i)
         if (T->agent_type[i] < 0 || T->agent_type[i] >= T->types) return 2;
     if (n == 0) return 0;  /* an empty batch: empty outputs (and no zero-size allocation) */
     float *nodes = aligned_alloc(4 * LANES, sizeof(float) * (size_t)whole(2 * n * D, LANES));
-    Branch social, modes;
-    trunk_branches(T, &social, &modes, nodes != NULL ? nodes + n * D : NULL);
-    float *states = (float *)modes.context;
-    const int64_t sizes[6] = {branch_packs(Bp, NULL, NULL, NULL, NULL),
-                              Bt != NULL ? branch_packs(Bt, NULL, NULL, NULL, NULL) : 0,
-                              encoder_packs(E, NULL, NULL, NULL, NULL),
-                              branch_packs(&social, NULL, NULL, NULL, NULL),
-                              branch_packs(&modes, NULL, NULL, NULL, NULL),
-                              head_packs(T, D, NULL, NULL, NULL, NULL)};
-    int64_t total = 0, offsets[6];
-    for (int m = 0; m < 6; ++m) {
-        offsets[m] = total;
-        total += sizes[m];
-    }
-    float *packed = packed_buffer(cache, capacity, total);
-    const int64_t layers = Bp->layers + (Bt != NULL ? Bt->layers : 0) + social.layers
-                           + modes.layers;
+    float *states = nodes != NULL ? nodes + n * D : NULL;
+    call.modes.context = states;
+    float *packed = packed_buffer(cache, capacity,
+                                  trunk_layout(&call, NULL, NULL, NULL, NULL, NULL, NULL));
+    const int64_t layers = encoder_layers(E) + social->layers + modes->layers;
     Packed *W = malloc(sizeof(Packed) * (size_t)layers);
-    Pack *packs = malloc(sizeof(Pack) * (size_t)(PACKS_PER_BLOCK * layers + 12));
+    Pack *packs = malloc(sizeof(Pack) * (size_t)(PACKS_PER_BLOCK * layers + ENCODER_PACKS
+                                                 + HEAD_PACKS));
     if (nodes == NULL || packed == NULL || W == NULL || packs == NULL) {
         free(nodes);
         free(W);
         free(packs);
         return 1;
     }
-    Packed *Wp = W, *Wt = W + Bp->layers, *Ws = Wt + (Bt != NULL ? Bt->layers : 0);
-    Packed *Wm = Ws + social.layers;
+    Packed *Wp = W, *Wt = W + E->points->layers, *Ws = W + encoder_layers(E);
+    Packed *Wm = Ws + social->layers;
     int64_t n_packs = 0;
     EncoderPacked P;
     float *head_w[4] = {NULL, NULL, NULL, NULL};
-    branch_packs(Bp, packed + offsets[0], Wp, packs, &n_packs);
-    if (Bt != NULL) branch_packs(Bt, packed + offsets[1], Wt, packs, &n_packs);
-    encoder_packs(E, packed + offsets[2], &P, packs, &n_packs);
-    branch_packs(&social, packed + offsets[3], Ws, packs, &n_packs);
-    branch_packs(&modes, packed + offsets[4], Wm, packs, &n_packs);
-    head_packs(T, D, packed + offsets[5], head_w, packs, &n_packs);
+    trunk_layout(&call, packed, W, &P, head_w, packs, &n_packs);
     uint64_t key[2] = {0, 0};
     int failed = 0, valid = 0;
     const int64_t kp = whole(K, 4), W2 = 2 * T->t_f;
 #pragma omp parallel num_threads(threads) reduction(| : failed)
     {
         pack_or_reuse(cache, packs, n_packs, key, &valid);
-        Scratch Sp, St, Ss, Sm;
-        EncoderScratch X;
-        float *bp = scratch(Bp, &Sp), *bt = Bt != NULL ? scratch(Bt, &St) : NULL;
-        float *bs = scratch(&social, &Ss), *bm = scratch(&modes, &Sm);
-        uint8_t *bx = encoder_scratch(E, &X);
+        EncoderThread enc;
+        encoder_thread(E, &enc);
+        Scratch Ss, Sm;
+        float *bs = scratch(social, &Ss), *bm = scratch(modes, &Sm);
         /* per thread: the mode queries, E_a (rows padded, zero), the head's hidden layers and
          * the shared offset's */
         float *dec = calloc((size_t)((2 + 3) * kp * D + D + W2 + 16), sizeof(float));
-        const int ready = bp != NULL && bx != NULL && (Bt == NULL || bt != NULL) && bs != NULL
-                          && bm != NULL && dec != NULL;
+        const int ready = enc.ready && bs != NULL && bm != NULL && dec != NULL;
         if (!ready) failed = 1;  /* its share of every loop is skipped; the call fails */
 #pragma omp for schedule(static)
         for (int64_t i = 0; i < n; ++i) {
             if (!ready) continue;
             float *node = nodes + i * D;
-            encode_agent(E, &P, Wp, Wt, &Sp, &St, &X, i, node);
+            encode_agent(E, &P, Wp, Wt, &enc.points, &enc.trends, &enc.X, i, node);
             const float *type = T->type_embed + T->agent_type[i] * D;
             for (int64_t c = 0; c < D; ++c) node[c] += type[c];
             if (i % A == 0)
@@ -1176,7 +1193,7 @@ int mfp_trunk_forward(const Trunk *net, const TrunkBatch *in, float *traj, float
 #pragma omp for schedule(static)
         for (int64_t b = 0; b < T->scenes; ++b) {
             if (!ready) continue;
-            agent(&social, Ws, &Ss, b, nodes + b * A * D, D, T->agent_mask + b * A, 1,
+            agent(social, Ws, &Ss, b, nodes + b * A * D, D, T->agent_mask + b * A, 1,
                   states + b * A * D);
         }
 #pragma omp for schedule(static)
@@ -1186,15 +1203,13 @@ int mfp_trunk_forward(const Trunk *net, const TrunkBatch *in, float *traj, float
             const float *state0 = states + b * A * D;
             for (int64_t k = 0; k < K; ++k)
                 for (int64_t c = 0; c < D; ++c) q[k * D + c] = T->queries[k * D + c] + state0[c];
-            agent(&modes, Wm, &Sm, b, q, D, T->agent_mask + b * A, 1, ea);
+            agent(modes, Wm, &Sm, b, q, D, T->agent_mask + b * A, 1, ea);
             decode_scene(T, head_w, ea, kp, D, state0, hidden, hidden + 3 * kp * D, b, traj, vel,
                          logits);
         }
-        free(bp);
-        free(bt);
+        encoder_thread_free(&enc);
         free(bs);
         free(bm);
-        free(bx);
         free(dec);
     }
     if (!valid) cache_store(cache, key);

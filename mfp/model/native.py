@@ -514,21 +514,25 @@ _BLOCK_FIELDS = len(_BranchBlock._fields_)
 _PACKED_FIELDS = tuple(i for i, (name, _) in enumerate(_BranchBlock._fields_)
                        if name.startswith(("proj_", "out_w", "up_w", "down_w")))
 _CACHES: dict[tuple, Tensor] = {}  # packed-weight buffers by the addresses of what they pack
-_CACHE_LIMIT = 32
+_KEPT_LIMIT = 32  # buffers (and graph plans) kept at most; the oldest go first
+
+
+def _keep(kept: dict, key, value):
+    """`kept[key] = value`, dropping the oldest entries beyond `_KEPT_LIMIT`."""
+    kept[key] = value
+    while len(kept) > _KEPT_LIMIT:
+        del kept[next(iter(kept))]
+    return value
 
 
 def _packed_cache(key: tuple, floats: int) -> Tensor:
     """The buffer branch_kernel.c keeps packed weights in between calls for the weights at
     these addresses (behind a header with a hash of their contents, so a buffer whose weights
-    changed, or whose addresses now hold other tensors, is repacked, never reused stale). The
-    oldest of more than `_CACHE_LIMIT` buffers is dropped."""
+    changed, or whose addresses now hold other tensors, is repacked, never reused stale)."""
     cache = _CACHES.get(key)
     if cache is None or cache.numel() < floats:
         with torch.inference_mode(False):
-            cache = torch.zeros(floats, dtype=torch.float32)
-        _CACHES[key] = cache
-        while len(_CACHES) > _CACHE_LIMIT:
-            del _CACHES[next(iter(_CACHES))]
+            cache = _keep(_CACHES, key, torch.zeros(floats, dtype=torch.float32))
     return cache
 
 
@@ -1065,7 +1069,6 @@ class _TrunkPlan:
 
 
 _PLANS: dict[tuple, _TrunkPlan] = {}  # graph calls' plans, by their settings
-_PLAN_LIMIT = 32
 
 
 def _trunk_call(feats: Tensor, hist: Tensor, hist_mask: Tensor, agent_mask: Tensor,
@@ -1080,9 +1083,7 @@ def _trunk_call(feats: Tensor, hist: Tensor, hist_mask: Tensor, agent_mask: Tens
     addresses = _addresses(tensors)
     plan = _PLANS.get(key)
     if plan is None:
-        plan = _PLANS[key] = _TrunkPlan(tensors, ints, floats)
-        while len(_PLANS) > _PLAN_LIMIT:
-            del _PLANS[next(iter(_PLANS))]
+        plan = _keep(_PLANS, key, _TrunkPlan(tensors, ints, floats))
     inputs = _trunk_batch(feats, hist, hist_mask, agent_mask, agent_type)
     with plan.lock:  # another thread's call may re-point the shared plan
         if addresses != plan.addresses:
